@@ -1,0 +1,35 @@
+# Every target installs what it needs first: a fresh clone needs no other step.
+# On a machine whose Python already has the packages (the GPU image plus .whl wheels):
+#   make train NO_INSTALL=1 PY=python3
+VENV ?= .venv
+PY ?= $(VENV)/bin/python
+ARGS ?=
+INSTALL := $(if $(NO_INSTALL),,install)
+
+.PHONY: install test train eval bench scene clean
+
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml constraints.txt
+	python3 -m venv $(VENV)
+	$(VENV)/bin/python -m pip install -q --upgrade pip
+	$(VENV)/bin/python -m pip install -q -c constraints.txt -e ".[test]"
+	touch $@
+
+test: $(INSTALL)
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q tests
+
+train: $(INSTALL)
+	$(PY) -m detumble_jax.train --exp paper $(ARGS)
+
+eval: $(INSTALL)
+	$(PY) -m detumble_jax.eval $(ARGS)
+
+bench: $(INSTALL)
+	$(PY) -m experiments.bench $(ARGS)
+
+scene: $(INSTALL)
+	$(PY) scenes/build_scene.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache

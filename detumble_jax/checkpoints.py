@@ -1,0 +1,91 @@
+"""Orbax checkpoints of a run: policy/value/normaliser parameters plus progress metadata.
+
+Orbax writes each step into a temporary directory and renames it when complete, so a
+run killed mid-write leaves no step that `latest_step` would pick.
+"""
+
+import json
+import pathlib
+
+from brax.training.acme import running_statistics
+import numpy as np
+import orbax.checkpoint as ocp
+
+CONFIG_FILE = "config.json"
+CKPT_DIR = "checkpoints"
+
+
+class CheckpointError(ValueError):
+  """A checkpoint or run directory is missing or unreadable."""
+
+
+def params_to_tree(params):
+  """Brax (normaliser, policy, value) params -> a plain nested dict of numpy arrays."""
+  norm, policy, value = params
+  tree = {"normalizer": {"mean": norm.mean, "std": norm.std,
+                         "count_hi": norm.count.hi, "count_lo": norm.count.lo,
+                         "summed_variance": norm.summed_variance},
+          "policy": policy, "value": value}
+  return _to_numpy(tree)
+
+
+def tree_to_params(tree):
+  """The inverse of params_to_tree, as Brax's restore_params expects."""
+  import jax.numpy as jp  # pylint: disable=import-outside-toplevel
+  from brax.training import types  # pylint: disable=import-outside-toplevel
+  n = tree["normalizer"]
+  count = types.UInt64(hi=jp.asarray(n["count_hi"], jp.uint32), lo=jp.asarray(n["count_lo"], jp.uint32))
+  norm = running_statistics.RunningStatisticsState(
+      mean=jp.asarray(n["mean"]), std=jp.asarray(n["std"]),
+      count=count, summed_variance=jp.asarray(n["summed_variance"]))
+  return norm, tree["policy"], tree["value"]
+
+
+def _to_numpy(tree):
+  if isinstance(tree, dict):
+    return {k: _to_numpy(v) for k, v in tree.items()}
+  return np.asarray(tree)
+
+
+def manager(run_dir, keep: int = 3) -> ocp.CheckpointManager:
+  """The run's checkpoint manager."""
+  path = pathlib.Path(run_dir).resolve() / CKPT_DIR
+  return ocp.CheckpointManager(
+      path, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))
+
+
+def save(mngr: ocp.CheckpointManager, step: int, params, meta: dict) -> None:
+  """Saves one checkpoint and waits until it is complete on disk."""
+  mngr.save(step, args=ocp.args.Composite(
+      params=ocp.args.StandardSave(params_to_tree(params)),
+      meta=ocp.args.JsonSave(meta)))
+  mngr.wait_until_finished()
+
+
+def latest(run_dir):
+  """(step, params tree, meta) of the newest complete checkpoint of a run directory."""
+  run_dir = pathlib.Path(run_dir)
+  if not (run_dir / CKPT_DIR).is_dir():
+    raise CheckpointError(f"no checkpoints in {run_dir}")
+  mngr = ocp.CheckpointManager(run_dir.resolve() / CKPT_DIR)
+  step = mngr.latest_step()
+  if step is None:
+    raise CheckpointError(f"no complete checkpoint in {run_dir / CKPT_DIR}")
+  try:
+    restored = mngr.restore(step, args=ocp.args.Composite(
+        params=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+  except Exception as e:  # orbax raises many types for damaged files
+    raise CheckpointError(f"checkpoint {run_dir / CKPT_DIR / str(step)} is unreadable: "
+                          f"{type(e).__name__}") from e
+  return step, _to_numpy(dict(restored["params"])), dict(restored["meta"])
+
+
+def read_config(run_dir) -> dict:
+  """The saved experiment config (config.json) of a run or checkpoint directory."""
+  path = pathlib.Path(run_dir) / CONFIG_FILE
+  if not path.is_file():
+    raise CheckpointError(f"no {CONFIG_FILE} in {run_dir}")
+  try:
+    return json.loads(path.read_text())
+  except json.JSONDecodeError as e:
+    raise CheckpointError(f"{path} is not valid JSON: {e.msg}") from e

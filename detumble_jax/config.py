@@ -1,0 +1,119 @@
+"""The one config object: every constant of the paper, named once, with its unit."""
+
+from ml_collections import config_dict
+
+# Table II of the paper (reward weights); the sign is in the weight.
+PAPER_REWARD_WEIGHTS = dict(
+    w_v=5.0,  # linear velocity (wide)
+    w_w=5.0,  # angular velocity (wide)
+    w_v_fine=-0.5,  # linear velocity (fine)
+    w_w_fine=-0.5,  # angular velocity (fine)
+    w_qvel=-0.1,  # joint velocities
+    w_torque=-0.001,  # joint torques
+    w_jitter=-1.0,  # action jitter
+    w_arms=-0.1,  # arm joint displacement
+    w_thrust=-0.25,  # base thruster force
+    w_wheel=-0.25,  # reaction wheel torque
+    w_collision=-100.0,  # collision penalty
+)
+
+
+def default_config() -> config_dict.ConfigDict:
+  """Returns a fresh config holding the paper's values as defaults."""
+  c = config_dict.ConfigDict()
+  c.scene = "dual_gen3_satellite.xml"  # file name under scenes/
+
+  c.timing = config_dict.ConfigDict(dict(
+      physics_dt=0.005,  # s, 200 Hz physics (must equal the scene's timestep)
+      substeps=4,  # physics steps per policy step: 50 Hz policy
+      episode_steps=750,  # policy steps: 15 s
+  ))
+
+  c.platform = config_dict.ConfigDict(dict(
+      base_mass=300.0,  # kg
+      target_mass=30.0,  # kg, centre of the randomized range
+      f_max=10.0,  # N per axis, thrusters
+      tau_max=5.0,  # N m per axis, reaction wheels
+  ))
+
+  c.action = config_dict.ConfigDict(dict(
+      # rad per 20 ms policy step: 0.02 rad / 0.02 s = 1.0 rad/s, below the Gen3's
+      # slowest joint speed limit (1.2218 rad/s for J5-J7).
+      dq_max=0.02,
+      # first-order wrench filter F_t = kappa F* + (1 - kappa) F_{t-1}, per policy step:
+      # kappa 0.2 is a time constant of -dt / ln(1 - kappa) = 0.09 s, a thruster/wheel lag.
+      kappa=0.2,
+  ))
+
+  c.initial = config_dict.ConfigDict(dict(
+      v_max=0.01,  # m/s per axis, target initial linear velocity bound
+      w_max=0.05,  # rad/s per axis, target initial angular velocity bound
+      mass_scale=0.2,  # target mass ~ target_mass * U(1 - s, 1 + s)
+      inertia_scale=0.2,  # each principal inertia ~ nominal * (m / m0) * U(1 - s, 1 + s)
+      com_offset=0.02,  # m per axis, target CoM offset ~ U(-c, c) in the target frame
+  ))
+
+  c.curriculum = config_dict.ConfigDict(dict(
+      end_fraction=0.7,  # level reaches 1 at 70% of training
+      total_steps_per_env=1,  # policy steps each env takes in the whole run (set by train)
+      start_steps_per_env=0,  # progress already made (set by train on resume)
+      # >= 0 pins the level; < 0 follows the schedule. The default, 1, is the full
+      # distribution (an imported env, evaluation); training experiments set -1.
+      fixed_level=1.0,
+  ))
+
+  c.noise = config_dict.ConfigDict(dict(
+      v_deb=5e-4,  # m/s, 1-sigma per axis, target linear velocity estimate
+      w_deb=1e-3,  # rad/s, 1-sigma per axis, target angular velocity estimate
+  ))
+
+  c.reward = config_dict.ConfigDict(dict(
+      **PAPER_REWARD_WEIGHTS,
+      # Kernel widths (not in the paper): the squares of the largest per-axis initial
+      # speeds, so r_wide is e^-1 at a speed of v_max (w_max) and near 1 at rest.
+      sigma_v=1e-4,  # (m/s)^2
+      sigma_w=2.5e-3,  # (rad/s)^2
+  ))
+
+  c.termination = config_dict.ConfigDict(dict(
+      max_body_speed=1.0,  # m/s, any body faster is implausible: terminate
+      max_body_rate=3.0,  # rad/s
+      max_joint_speed=10.0,  # rad/s
+  ))
+  return c
+
+
+def validate(c: config_dict.ConfigDict) -> None:
+  """Raises ValueError naming the first out-of-range value."""
+  checks = [
+      ("timing.physics_dt", c.timing.physics_dt > 0),
+      ("timing.substeps", c.timing.substeps >= 1),
+      ("timing.episode_steps", c.timing.episode_steps >= 1),
+      ("platform.f_max", c.platform.f_max > 0),
+      ("platform.tau_max", c.platform.tau_max > 0),
+      ("action.dq_max", c.action.dq_max > 0),
+      ("action.kappa", 0.0 < c.action.kappa <= 1.0),
+      ("initial.v_max", c.initial.v_max >= 0),
+      ("initial.w_max", c.initial.w_max >= 0),
+      ("initial.mass_scale", 0.0 <= c.initial.mass_scale < 1.0),
+      ("initial.inertia_scale", 0.0 <= c.initial.inertia_scale < 1.0),
+      ("initial.com_offset", c.initial.com_offset >= 0),
+      ("curriculum.end_fraction", 0.0 < c.curriculum.end_fraction <= 1.0),
+      ("curriculum.total_steps_per_env", c.curriculum.total_steps_per_env >= 1),
+      ("curriculum.start_steps_per_env", c.curriculum.start_steps_per_env >= 0),
+      ("curriculum.fixed_level", c.curriculum.fixed_level <= 1.0),
+      ("noise.v_deb", c.noise.v_deb >= 0),
+      ("noise.w_deb", c.noise.w_deb >= 0),
+      ("reward.sigma_v", c.reward.sigma_v > 0),
+      ("reward.sigma_w", c.reward.sigma_w > 0),
+  ]
+  for name, ok in checks:
+    if not ok:
+      raise ValueError(f"config value out of range: {name} = {_get(c, name)!r}")
+
+
+def _get(c: config_dict.ConfigDict, dotted: str):
+  """Returns the value at a dotted path."""
+  for part in dotted.split("."):
+    c = c[part]
+  return c

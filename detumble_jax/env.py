@@ -1,0 +1,207 @@
+"""DetumbleEnv: the post-capture detumbling task on MJX, pure reset/step for jit and vmap."""
+
+import copy
+
+from brax.envs.base import Env, State
+import jax
+from jax import numpy as jp
+import mujoco
+from mujoco import mjx
+from ml_collections import config_dict
+import numpy as np
+
+from detumble_jax import config as config_lib
+from detumble_jax import control, initial, model as model_lib, observe, rewards
+from detumble_jax.arrays import free_joint_qvel
+
+RESIDUALS = ("v_deb", "v_base", "w_deb", "w_base")
+METRIC_KEYS = (tuple(f"reward/{t}" for t in rewards.TERMS) + RESIDUALS
+               + tuple(f"final/{r}" for r in RESIDUALS)
+               + ("collisions", "unstable", "curriculum_level"))
+
+
+def frozen(cfg) -> config_dict.FrozenConfigDict:
+  """An immutable, validated copy of a config (default_config() when None)."""
+  cfg = config_lib.default_config() if cfg is None else copy.deepcopy(cfg)
+  config_lib.validate(cfg)
+  return config_dict.FrozenConfigDict(cfg)
+
+
+def unstable(qpos, qvel, kin, idx, term):
+  """True where the physics state is non-finite or implausibly fast."""
+  finite = jp.all(jp.isfinite(qpos)) & jp.all(jp.isfinite(qvel))
+  speeds = jp.stack([jp.linalg.norm(kin.v_base), jp.linalg.norm(kin.v_deb)])
+  rates = jp.stack([jp.linalg.norm(kin.w_base), jp.linalg.norm(kin.w_deb)])
+  too_fast = ((jp.max(speeds) > term.max_body_speed) | (jp.max(rates) > term.max_body_rate)
+              | (jp.max(jp.abs(qvel[idx.arm_qvel])) > term.max_joint_speed))
+  return ~finite | too_fast
+
+
+class DetumbleEnv(Env):
+  """Dual-arm servicer holding a tumbling target; the policy drives the system to rest."""
+
+  def __init__(self, config=None):
+    self._cfg = frozen(config)
+    self._mj_model = model_lib.load_model(self._cfg)
+    self._idx = model_lib.scene_index(self._mj_model)
+    self._mjx_model = mjx.put_model(self._mj_model)
+    data0 = mujoco.MjData(self._mj_model)
+    mujoco.mj_resetDataKeyframe(self._mj_model, data0, self._idx.keyframe)
+    mujoco.mj_forward(self._mj_model, data0)
+    self._data0 = mjx.put_data(self._mj_model, data0)
+    self._key_qpos = np.array(data0.qpos)
+    self._key_ctrl = np.array(data0.ctrl)
+    self._nominal_inertia = model_lib.nominal_target_inertia(self._mj_model)
+    self._nominal_ipos = np.array(self._mj_model.body_ipos[self._idx.target_body])
+    self._base_com = model_lib.base_com(self._mj_model)
+    self._pair_table = self._pair_lookup()
+
+  # --- Brax Env interface -------------------------------------------------------------
+  @property
+  def observation_size(self) -> int:
+    return observe.OBS_SIZE
+
+  @property
+  def action_size(self) -> int:
+    return control.N_JOINTS + control.N_WRENCH
+
+  @property
+  def backend(self) -> str:
+    return "mjx"
+
+  @property
+  def config(self) -> config_dict.FrozenConfigDict:
+    return self._cfg
+
+  @property
+  def mj_model(self) -> mujoco.MjModel:
+    return self._mj_model
+
+  @property
+  def index(self) -> model_lib.SceneIndex:
+    return self._idx
+
+  def reset(self, rng: jax.Array) -> State:
+    """A fresh episode at the curriculum level of the run's start."""
+    start = jp.asarray(self._cfg.curriculum.start_steps_per_env, jp.int32)
+    return self.reset_with_progress(rng, start)
+
+  def reset_with_progress(self, rng: jax.Array, progress: jax.Array) -> State:
+    """A fresh episode at the curriculum level of `progress` policy steps into the run."""
+    rng, k_draw, k_noise = jax.random.split(rng, 3)
+    level = initial.curriculum_level(progress, self._cfg)
+    u = jax.random.uniform(k_draw, (initial.N_UNIFORMS,))
+    draw = initial.draw_target(u, level, self._nominal_inertia, self._cfg)
+    return self.reset_from_draw(rng, draw, progress, level, k_noise)
+
+  def reset_from_draw(self, rng, draw: initial.TargetDraw, progress, level, k_noise) -> State:
+    """The state at the capture keyframe with the given target draw."""
+    data = self.initial_data(draw)
+    kin = self._kinematics(data, draw.com)
+    zeros_action = jp.zeros(self.action_size)
+    noise = jax.random.normal(k_noise, (6,))
+    obs = observe.observation(kin, jp.zeros(6), noise, zeros_action, self._cfg)
+    info = {
+        "rng": rng,
+        "progress": jp.asarray(progress, jp.int32),
+        "t": jp.zeros((), jp.int32),
+        "prev_action": zeros_action,
+        "unit_wrench": jp.zeros(control.N_WRENCH),
+        "base_twist": jp.concatenate([kin.v_base, kin.w_base]),
+        "target_mass": jp.asarray(draw.mass, jp.float32),
+        "target_inertia": jp.asarray(draw.inertia, jp.float32),
+        "target_com": jp.asarray(draw.com, jp.float32),
+    }
+    metrics = {k: jp.zeros(()) for k in METRIC_KEYS}
+    metrics["curriculum_level"] = jp.asarray(level, jp.float32)
+    return State(data, observe.sanitize(obs), jp.zeros(()), jp.zeros(()), metrics, info)
+
+  def step(self, state: State, action: jax.Array) -> State:
+    """One 50 Hz policy step: servo targets and filtered wrench, 4 physics substeps."""
+    cfg, idx, info = self._cfg, self._idx, state.info
+    data = state.pipeline_state
+    ctrl, unit_wrench = control.actuator_controls(
+        data.qpos[idx.arm_qpos], action, info["unit_wrench"], cfg)
+    data = data.replace(ctrl=ctrl)
+    sys = self.target_model(info["target_mass"], info["target_inertia"], info["target_com"])
+    data = jax.lax.fori_loop(0, cfg.timing.substeps, lambda _, d: mjx.step(sys, d), data)
+
+    kin = self._kinematics(data, info["target_com"])
+    a = jp.clip(action, -1.0, 1.0)
+    n_collisions = self.count_collisions(data)
+    terms = rewards.reward_terms(kin, data.actuator_force[idx.servo_actuators], a,
+                                 info["prev_action"], unit_wrench, n_collisions, cfg.reward)
+    bad = unstable(data.qpos, data.qvel, kin, idx, cfg.termination)
+    rng, k_noise = jax.random.split(info["rng"])
+    noise = jax.random.normal(k_noise, (6,))
+    obs = observe.sanitize(observe.observation(kin, info["base_twist"], noise, a, cfg))
+    reward = jp.where(bad, 0.0, rewards.total_reward(terms))
+
+    t = info["t"] + 1
+    progress = info["progress"] + 1
+    info = {**info, "rng": rng, "progress": progress, "t": t, "prev_action": a,
+            "unit_wrench": unit_wrench, "base_twist": jp.concatenate([kin.v_base, kin.w_base])}
+    # merged, so keys a wrapper added at reset (Brax's eval 'reward') keep the structure
+    metrics = {**state.metrics, **self._metrics(terms, kin, n_collisions, bad, t, progress)}
+    return state.replace(pipeline_state=data, obs=obs, reward=reward,
+                         done=bad.astype(jp.float32), metrics=metrics, info=info)
+
+  # --- physics helpers ----------------------------------------------------------------
+  def initial_data(self, draw: initial.TargetDraw) -> mjx.Data:
+    """MJX data at the keyframe, the target moving with draw.v0, draw.w0 (world, at its CoM)."""
+    idx = self._idx
+    qpos = jp.asarray(self._key_qpos)
+    quat = qpos[idx.target_qpos[3:7]]
+    qvel6 = free_joint_qvel(jp.asarray(draw.v0), jp.asarray(draw.w0), quat,
+                            jp.asarray(self._nominal_ipos) + draw.com)
+    qvel = jp.zeros(self._mj_model.nv).at[idx.target_qvel].set(qvel6)
+    return self._data0.replace(
+        qpos=qpos, qvel=qvel, ctrl=jp.asarray(self._key_ctrl),
+        qacc_warmstart=jp.zeros(self._mj_model.nv), time=jp.zeros(()))
+
+  def target_model(self, mass, inertia, com) -> mjx.Model:
+    """The MJX model with this episode's target mass (kg), inertia (kg m^2) and CoM (m)."""
+    m, t = self._mjx_model, self._idx.target_body
+    return m.replace(
+        body_mass=m.body_mass.at[t].set(mass),
+        body_inertia=m.body_inertia.at[t].set(inertia),
+        body_ipos=m.body_ipos.at[t].set(jp.asarray(self._nominal_ipos) + com))
+
+  def count_collisions(self, data: mjx.Data) -> jax.Array:
+    """n_C: number of counted contact pairs in penetration (distance < 0)."""
+    contact = data._impl.contact  # pylint: disable=protected-access
+    if contact.dist.shape[0] == 0:
+      return jp.zeros(())
+    g = contact.geom
+    pair = jp.asarray(self._pair_table)[jp.minimum(g[:, 0], g[:, 1]), jp.maximum(g[:, 0], g[:, 1])]
+    npair = len(self._idx.pair_geoms)
+    closest = jax.ops.segment_min(contact.dist, pair, num_segments=npair)
+    return jp.sum(closest < 0.0).astype(jp.float32)
+
+  def _pair_lookup(self):
+    """Table from a sorted geom-id pair to its contact pair index."""
+    ng = self._mj_model.ngeom
+    table = np.zeros((ng, ng), np.int32)
+    for i, (a, b) in enumerate(self._idx.pair_geoms.tolist()):
+      table[min(a, b), max(a, b)] = i
+    return table
+
+  def _kinematics(self, data, target_com):
+    """True kinematics of an MJX state."""
+    return observe.read_kinematics(data.qpos, data.qvel, self._idx, jp.asarray(self._base_com),
+                                   jp.asarray(self._nominal_ipos) + target_com)
+
+  def _metrics(self, terms, kin, n_collisions, bad, t, progress):
+    """Metrics under the keys fixed at reset (METRIC_KEYS); non-finite values read 0."""
+    clean = lambda x: jp.where(jp.isfinite(x), x, 0.0)
+    res = {"v_deb": jp.linalg.norm(kin.v_deb), "v_base": jp.linalg.norm(kin.v_base),
+           "w_deb": jp.linalg.norm(kin.w_deb), "w_base": jp.linalg.norm(kin.w_base)}
+    last = (t >= self._cfg.timing.episode_steps).astype(jp.float32)
+    metrics = {f"reward/{k}": clean(v) for k, v in terms.items()}
+    metrics.update({k: clean(v) for k, v in res.items()})
+    metrics.update({f"final/{k}": clean(v) * last for k, v in res.items()})
+    metrics["collisions"] = n_collisions
+    metrics["unstable"] = bad.astype(jp.float32)
+    metrics["curriculum_level"] = jp.asarray(initial.curriculum_level(progress, self._cfg),
+                                             jp.float32)
+    return metrics

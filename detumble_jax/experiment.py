@@ -1,0 +1,94 @@
+"""Experiment configs: loading by name, dotted --set overrides, JSON round trip."""
+
+import ast
+import importlib
+import json
+import pathlib
+
+from ml_collections import config_dict
+
+from detumble_jax import config as config_lib
+
+EXPERIMENTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "experiments"
+
+
+class ConfigError(ValueError):
+  """An unknown experiment, an unknown key or a bad value."""
+
+
+def available() -> list:
+  """Names of the experiments under experiments/."""
+  return sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.py")
+                if not p.stem.startswith("_") and p.stem != "bench")
+
+
+def load(name: str) -> config_dict.ConfigDict:
+  """A fresh config of the named experiment."""
+  if name not in available():
+    raise ConfigError(f"unknown experiment {name!r}; available: {', '.join(available())}")
+  return importlib.import_module(f"experiments.{name}").config()
+
+
+def _parse(text: str):
+  """A Python literal if the text is one, else the text itself."""
+  try:
+    return ast.literal_eval(text)
+  except (ValueError, SyntaxError):
+    return text
+
+
+def apply_override(cfg: config_dict.ConfigDict, assignment: str) -> None:
+  """Applies one 'dotted.key=value' to cfg in place; raises ConfigError if invalid."""
+  if "=" not in assignment:
+    raise ConfigError(f"--set expects key=value, got {assignment!r}")
+  key, text = assignment.split("=", 1)
+  *parents, leaf = key.strip().split(".")
+  node = cfg
+  for part in parents:
+    if not isinstance(node, config_dict.ConfigDict) or part not in node:
+      raise ConfigError(f"unknown config key {key!r}")
+    node = node[part]
+  if not isinstance(node, config_dict.ConfigDict) or leaf not in node:
+    raise ConfigError(f"unknown config key {key!r}")
+  if isinstance(node[leaf], config_dict.ConfigDict):
+    raise ConfigError(f"config key {key!r} is a group, not a value")
+  value = _parse(text)
+  old = node[leaf]
+  if isinstance(old, tuple) and isinstance(value, list):
+    value = tuple(value)
+  if isinstance(old, bool) != isinstance(value, bool):
+    raise ConfigError(f"bad value for {key}: {text!r} (expected {type(old).__name__})")
+  try:
+    node[leaf] = value
+  except (TypeError, ValueError) as e:
+    raise ConfigError(f"bad value for {key}: {text!r} (expected {type(old).__name__})") from e
+
+
+def validate(cfg: config_dict.ConfigDict) -> None:
+  """Checks the env values and the PPO batch arithmetic; raises ConfigError."""
+  try:
+    config_lib.validate(cfg.env)
+  except ValueError as e:
+    raise ConfigError(str(e)) from e
+  p = cfg.ppo
+  positive = ("num_timesteps", "num_envs", "unroll_length", "batch_size", "num_minibatches",
+              "num_updates_per_batch", "num_evals", "num_eval_envs")
+  for name in positive:
+    if p[name] <= 0:
+      raise ConfigError(f"config value out of range: ppo.{name} = {p[name]!r}")
+  if (p.batch_size * p.num_minibatches) % p.num_envs:
+    raise ConfigError("ppo.batch_size * ppo.num_minibatches must be a multiple of ppo.num_envs")
+  if not 0.0 < p.discounting <= 1.0:
+    raise ConfigError(f"config value out of range: ppo.discounting = {p.discounting!r}")
+  if p.learning_rate <= 0:
+    raise ConfigError(f"config value out of range: ppo.learning_rate = {p.learning_rate!r}")
+
+
+def to_json(cfg: config_dict.ConfigDict) -> str:
+  """The config as indented JSON."""
+  return json.dumps(json.loads(cfg.to_json()), indent=2, sort_keys=True)
+
+
+def from_dict(d: dict) -> config_dict.ConfigDict:
+  """A config rebuilt from its JSON form (lists stand where tuples were)."""
+  return config_dict.ConfigDict(d)

@@ -1,0 +1,110 @@
+"""Loads the scene and finds bodies, joints and actuators by name."""
+
+import dataclasses
+import pathlib
+
+import mujoco
+import numpy as np
+
+SCENES_DIR = pathlib.Path(__file__).resolve().parent.parent / "scenes"
+ARM_JOINTS = tuple(f"{side}_j{i}" for side in ("left", "right") for i in range(1, 8))
+WRENCH_ACTUATORS = ("base_fx", "base_fy", "base_fz", "base_tx", "base_ty", "base_tz")
+KEYFRAME = "capture"
+
+
+class SceneError(ValueError):
+  """The scene file is missing or does not match the config."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneIndex:
+  """Static indices into qpos, qvel and the model, as numpy int arrays."""
+  base_body: int
+  target_body: int
+  base_qpos: np.ndarray
+  base_qvel: np.ndarray
+  target_qpos: np.ndarray
+  target_qvel: np.ndarray
+  arm_qpos: np.ndarray
+  arm_qvel: np.ndarray
+  servo_actuators: np.ndarray
+  wrench_actuators: np.ndarray
+  keyframe: int
+  pair_geoms: np.ndarray  # (npair, 2) geom ids of the counted contact pairs
+
+
+def scene_path(name: str) -> pathlib.Path:
+  """Absolute path of a scene file under scenes/."""
+  return SCENES_DIR / name
+
+
+def load_model(cfg) -> mujoco.MjModel:
+  """The MjModel of cfg.scene, checked against the config."""
+  path = scene_path(cfg.scene)
+  if not path.is_file():
+    raise SceneError(f"scene file not found: {path}")
+  model = mujoco.MjModel.from_xml_path(str(path))
+  check_model(model, cfg)
+  return model
+
+
+def _free_dofs(model, joint_name):
+  jid = model.joint(joint_name).id
+  return (np.arange(model.jnt_qposadr[jid], model.jnt_qposadr[jid] + 7),
+          np.arange(model.jnt_dofadr[jid], model.jnt_dofadr[jid] + 6))
+
+
+def scene_index(model: mujoco.MjModel) -> SceneIndex:
+  """Indices of the named parts of the scene."""
+  base_qpos, base_qvel = _free_dofs(model, "base_free")
+  target_qpos, target_qvel = _free_dofs(model, "target_free")
+  joints = [model.joint(n).id for n in ARM_JOINTS]
+  return SceneIndex(
+      base_body=model.body("base").id,
+      target_body=model.body("target").id,
+      base_qpos=base_qpos, base_qvel=base_qvel,
+      target_qpos=target_qpos, target_qvel=target_qvel,
+      arm_qpos=np.asarray(model.jnt_qposadr[joints]),
+      arm_qvel=np.asarray(model.jnt_dofadr[joints]),
+      servo_actuators=np.asarray([model.actuator(n).id for n in ARM_JOINTS]),
+      wrench_actuators=np.asarray([model.actuator(n).id for n in WRENCH_ACTUATORS]),
+      keyframe=model.key(KEYFRAME).id,
+      pair_geoms=np.stack([model.pair_geom1, model.pair_geom2], axis=1),
+  )
+
+
+def check_model(model: mujoco.MjModel, cfg) -> None:
+  """Raises SceneError where the scene disagrees with the config."""
+  idx = scene_index(model)
+  expect = [
+      ("timestep", model.opt.timestep, cfg.timing.physics_dt),
+      ("base mass", model.body_mass[idx.base_body], cfg.platform.base_mass),
+      ("target mass", model.body_mass[idx.target_body], cfg.platform.target_mass),
+  ]
+  for what, got, want in expect:
+    if not np.isclose(got, want, rtol=1e-9):
+      raise SceneError(f"scene {cfg.scene}: {what} is {got}, config says {want}")
+  if model.nu != len(ARM_JOINTS) + len(WRENCH_ACTUATORS):
+    raise SceneError(f"scene {cfg.scene}: {model.nu} actuators, expected 20")
+  if np.any(idx.servo_actuators != np.arange(14)) or np.any(idx.wrench_actuators != np.arange(14, 20)):
+    raise SceneError(f"scene {cfg.scene}: actuators must be the 14 servos then the 6 wrench axes")
+
+
+def nominal_target_inertia(model: mujoco.MjModel) -> np.ndarray:
+  """The scene's principal inertia of the target (kg m^2)."""
+  return np.array(model.body_inertia[model.body("target").id])
+
+
+def base_com(model: mujoco.MjModel) -> np.ndarray:
+  """The base's CoM in its body frame (m)."""
+  return np.array(model.body_ipos[model.body("base").id])
+
+
+def colliding_pairs_cpu(model: mujoco.MjModel, data: mujoco.MjData) -> int:
+  """Number of counted pairs in penetration (distance < 0) in a C MuJoCo state."""
+  pairs = set()
+  for i in range(data.ncon):
+    c = data.contact[i]
+    if c.dist < 0:
+      pairs.add((min(c.geom1, c.geom2), max(c.geom1, c.geom2)))
+  return len(pairs)

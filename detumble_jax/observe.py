@@ -1,0 +1,67 @@
+"""Table I observation (66 floats) and its noise (array functions for MJX and C MuJoCo).
+
+Order and frames of the observation vector:
+  [0:3]   v_deb estimate   target CoM linear velocity, base frame, m/s, noisy
+  [3:6]   w_deb estimate   target angular velocity, base frame, rad/s, noisy
+  [6:9]   v_b              base CoM linear velocity, base frame, m/s
+  [9:12]  w_b              base angular velocity, base frame, rad/s
+  [12:15] a_b              base linear acceleration over the last policy step, base frame, m/s^2
+  [15:18] alpha_b          base angular acceleration over the last policy step, base frame, rad/s^2
+  [18:32] q                arm joint positions, left J1-J7 then right J1-J7, rad
+  [32:46] qdot             arm joint velocities, rad/s
+  [46:66] a_{t-1}          previous policy action (14 joint deltas, 6 wrench), unit range
+The base frame is the frame of an onboard sensor: the target estimate comes from the
+servicer's own tracking and the rates from its IMU, so both are expressed there.
+"""
+
+from typing import NamedTuple
+
+from detumble_jax.arrays import free_body_velocity, quat_to_mat, xp_of
+
+OBS_SIZE = 66
+
+
+class Kinematics(NamedTuple):
+  """True state read from qpos/qvel: world-frame CoM velocities, joints, base rotation."""
+  v_base: object  # m/s, world
+  w_base: object  # rad/s, world
+  v_deb: object  # m/s, world
+  w_deb: object  # rad/s, world
+  q: object  # rad
+  qdot: object  # rad/s
+  rot_base: object  # base-to-world rotation matrix
+
+
+def read_kinematics(qpos, qvel, idx, base_com, target_com):
+  """Kinematics from generalized coordinates; *_com are CoM positions in body frames (m)."""
+  v_base, w_base = free_body_velocity(
+      qvel[idx.base_qvel], qpos[idx.base_qpos[3:7]], base_com)
+  v_deb, w_deb = free_body_velocity(
+      qvel[idx.target_qvel], qpos[idx.target_qpos[3:7]], target_com)
+  return Kinematics(v_base, w_base, v_deb, w_deb, qpos[idx.arm_qpos],
+                    qvel[idx.arm_qvel], quat_to_mat(qpos[idx.base_qpos[3:7]]))
+
+
+
+def observation(kin: Kinematics, prev_base_twist, noise_unit, prev_action, cfg):
+  """The 66-float observation; prev_base_twist is (v_b, w_b) world at the last step."""
+  xp = xp_of(kin.v_base, prev_base_twist, noise_unit, prev_action)
+  rt = kin.rot_base.T  # world -> base frame
+  policy_dt = cfg.timing.physics_dt * cfg.timing.substeps
+  twist = xp.concatenate([kin.v_base, kin.w_base])
+  accel = (twist - prev_base_twist) / policy_dt
+  sigma = xp.asarray([cfg.noise.v_deb] * 3 + [cfg.noise.w_deb] * 3)
+  noisy = xp.concatenate([kin.v_deb, kin.w_deb]) + sigma * noise_unit
+  obs = xp.concatenate([
+      rt @ noisy[0:3], rt @ noisy[3:6],
+      rt @ kin.v_base, rt @ kin.w_base,
+      rt @ accel[0:3], rt @ accel[3:6],
+      kin.q, kin.qdot, prev_action,
+  ])
+  return obs
+
+
+def sanitize(obs):
+  """Replaces non-finite entries by zero so that no NaN reaches the policy."""
+  xp = xp_of(obs)
+  return xp.where(xp.isfinite(obs), obs, 0.0)

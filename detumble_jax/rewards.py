@@ -1,0 +1,89 @@
+"""The reward of eq. (1)-(3) and the safety term, one pure function per term.
+
+Every function takes numpy or jax.numpy arrays. Velocities are true (noise-free),
+world frame, at the CoM: m/s and rad/s. Weights carry their sign (Table II).
+Squared norms are used for the regularisation and energy sums (Isaac Lab's
+joint_vel_l2 / joint_torques_l2 / action_rate_l2 convention, which the paper's
+weights were tuned with); the energy terms use the normalised commands (unit range),
+since in newtons the thruster term alone would outweigh the whole detumble reward.
+"""
+
+from detumble_jax.arrays import xp_of
+
+TERMS = ("wide", "fine", "qvel", "torque", "jitter", "arms", "thrust", "wheel", "collision")
+
+
+def _sq(x):
+  return xp_of(x).sum(x * x)
+
+
+def detumble_wide(v_b, w_b, v_deb, w_deb, w_v, w_w, sigma_v, sigma_w):
+  """r_wide = sum_i w_v exp(-|v_i|^2 / sigma_v) + w_w exp(-|w_i|^2 / sigma_w), i in {b, deb}."""
+  xp = xp_of(v_b, w_b, v_deb, w_deb)
+  lin = xp.exp(-_sq(v_b) / sigma_v) + xp.exp(-_sq(v_deb) / sigma_v)
+  ang = xp.exp(-_sq(w_b) / sigma_w) + xp.exp(-_sq(w_deb) / sigma_w)
+  return w_v * lin + w_w * ang
+
+
+def detumble_fine(v_b, w_b, v_deb, w_deb, w_v_fine, w_w_fine):
+  """r_fine = sum_i w_v,fine sum |v_i|^0.5 + w_w,fine sum |w_i|^0.5 (per-axis roots)."""
+  xp = xp_of(v_b, w_b, v_deb, w_deb)
+  root = lambda x: xp.sum(xp.sqrt(xp.abs(x)))
+  return w_v_fine * (root(v_b) + root(v_deb)) + w_w_fine * (root(w_b) + root(w_deb))
+
+
+def joint_velocity_penalty(qdot, w_qvel):
+  """w_qdot * sum qdot^2 (rad/s)."""
+  return w_qvel * _sq(qdot)
+
+
+def joint_torque_penalty(tau, w_torque):
+  """w_tau * sum tau^2 (N m), the servo torques actually applied."""
+  return w_torque * _sq(tau)
+
+
+def jitter_penalty(action, prev_action, w_jitter):
+  """w_jitter * ||a_t - a_{t-1}||^2 over the whole clipped 20-vector."""
+  return w_jitter * _sq(action - prev_action)
+
+
+def arm_energy(dq_unit, w_arms):
+  """w_arms * sum dq^2, joint deltas in unit range."""
+  return w_arms * _sq(dq_unit)
+
+
+def thrust_energy(unit_wrench, w_thrust):
+  """w_th * sum f_b^2, applied (filtered) thrust as a fraction of f_max."""
+  return w_thrust * _sq(unit_wrench[0:3])
+
+
+def wheel_energy(unit_wrench, w_wheel):
+  """w_rt * sum tau_b^2, applied (filtered) wheel torque as a fraction of tau_max."""
+  return w_wheel * _sq(unit_wrench[3:6])
+
+
+def collision_penalty(n_collisions, w_collision):
+  """w_C * n_C."""
+  return w_collision * n_collisions
+
+
+def reward_terms(kin, tau, action, prev_action, unit_wrench, n_collisions, rw):
+  """All terms by name (see TERMS); action is the clipped 20-vector, rw the reward config."""
+  return {
+      "wide": detumble_wide(kin.v_base, kin.w_base, kin.v_deb, kin.w_deb,
+                            rw.w_v, rw.w_w, rw.sigma_v, rw.sigma_w),
+      "fine": detumble_fine(kin.v_base, kin.w_base, kin.v_deb, kin.w_deb,
+                            rw.w_v_fine, rw.w_w_fine),
+      "qvel": joint_velocity_penalty(kin.qdot, rw.w_qvel),
+      "torque": joint_torque_penalty(tau, rw.w_torque),
+      "jitter": jitter_penalty(action, prev_action, rw.w_jitter),
+      "arms": arm_energy(action[0:14], rw.w_arms),
+      "thrust": thrust_energy(unit_wrench, rw.w_thrust),
+      "wheel": wheel_energy(unit_wrench, rw.w_wheel),
+      "collision": collision_penalty(n_collisions, rw.w_collision),
+  }
+
+
+def total_reward(terms):
+  """R = R_detumble + R_reg + R_energy + R_safe."""
+  return sum(terms[name] for name in TERMS)

@@ -1,0 +1,213 @@
+"""Train a detumbling policy with Brax PPO; Orbax checkpoints, resume, metrics and a curve.
+
+  python -m detumble_jax.train --exp paper [--out DIR] [--seed S] [--resume RUN_DIR]
+                               [--set key=value ...]
+"""
+
+import argparse
+import datetime
+import functools
+import json
+import math
+import os
+import pathlib
+import sys
+import time
+
+EXIT_BAD_INPUT = 2
+
+
+def parse_args(argv):
+  """Command-line arguments."""
+  p = argparse.ArgumentParser(prog="python -m detumble_jax.train", description=__doc__.split("\n")[0])
+  p.add_argument("--exp", default="paper", help="experiment name under experiments/")
+  p.add_argument("--out", default=None, help="run directory (default runs/<exp>-<timestamp>)")
+  p.add_argument("--seed", type=int, default=None, help="PPO seed (overrides ppo.seed)")
+  p.add_argument("--resume", default=None, help="run directory to continue from its newest checkpoint")
+  p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                 help="override a config value by dotted name, e.g. ppo.learning_rate=1e-3")
+  p.add_argument("--quiet", action="store_true", help="no progress lines")
+  return p.parse_args(argv)
+
+
+def enable_compile_cache() -> str:
+  """Persistent XLA compile cache on accelerators, so that a second start compiles faster.
+
+  Not on the CPU: XLA:CPU's cached AOT results warn about host features at every load.
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+  if jax.default_backend() == "cpu":
+    return ""
+  path = os.environ.get("DETUMBLE_JAX_CACHE",
+                        str(pathlib.Path.home() / ".cache" / "detumble_jax" / "xla"))
+  jax.config.update("jax_compilation_cache_dir", path)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+  return path
+
+
+def network_factory(net):
+  """The paper's policy and value MLPs for Brax PPO."""
+  import jax  # pylint: disable=import-outside-toplevel
+  from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
+  return functools.partial(
+      ppo_networks.make_ppo_networks,
+      policy_hidden_layer_sizes=tuple(net.policy_hidden),
+      value_hidden_layer_sizes=tuple(net.value_hidden),
+      activation=getattr(jax.nn, net.activation))
+
+
+def prepare_run_dir(out, exp_name) -> pathlib.Path:
+  """A new, writable, empty run directory (never one holding results)."""
+  stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+  run_dir = pathlib.Path(out) if out else pathlib.Path("runs") / f"{exp_name}-{stamp}"
+  if run_dir.exists() and any(run_dir.iterdir()):
+    raise FileExistsError(f"run directory {run_dir} is not empty (use --resume to continue it)")
+  run_dir.mkdir(parents=True, exist_ok=True)
+  probe = run_dir / ".write-test"
+  probe.write_text("")
+  probe.unlink()
+  return run_dir
+
+
+def schedule(cfg, done_steps: int):
+  """Sets the curriculum fields of the env config for a run that has done_steps already."""
+  p = cfg.ppo
+  cfg.env.curriculum.total_steps_per_env = max(1, p.num_timesteps // p.num_envs)
+  cfg.env.curriculum.start_steps_per_env = done_steps // p.num_envs
+
+
+def level_at(cfg, env_steps: int) -> float:
+  """Training curriculum level after env_steps environment steps of the run."""
+  from detumble_jax import initial  # pylint: disable=import-outside-toplevel
+  return float(initial.curriculum_level(env_steps / cfg.ppo.num_envs, cfg.env))
+
+
+class Recorder:
+  """Writes metrics.jsonl and the progress line; saves checkpoints at each evaluation."""
+
+  def __init__(self, cfg, run_dir, done_before, quiet):
+    from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
+    self.cfg, self.run_dir, self.done_before, self.quiet = cfg, run_dir, done_before, quiet
+    self.mngr = checkpoints.manager(run_dir, cfg.run.keep_checkpoints)
+    self.t0 = time.time()
+    self.first_step_time = None
+
+  def save(self, current_step, make_policy, params):
+    """policy_params_fn: an Orbax checkpoint at every evaluation after the start."""
+    del make_policy
+    from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
+    if current_step == 0:
+      return
+    steps = self.done_before + int(current_step)
+    meta = {"env_steps": steps, "num_timesteps": self.cfg.ppo.num_timesteps,
+            "curriculum_level": level_at(self.cfg, steps), "wall_s": time.time() - self.t0}
+    checkpoints.save(self.mngr, steps, params, meta)
+
+  def progress(self, current_step, metrics):
+    """progress_fn: one JSON line per evaluation and a progress line with steps/s and ETA."""
+    steps = self.done_before + int(current_step)
+    elapsed = time.time() - self.t0
+    if current_step > 0 and self.first_step_time is None:
+      self.first_step_time = elapsed
+    row = {"env_steps": steps, "wall_s": elapsed, "curriculum_level": level_at(self.cfg, steps)}
+    row.update({k: float(v) for k, v in metrics.items() if _is_scalar(v)})
+    with open(self.run_dir / "metrics.jsonl", "a") as f:
+      f.write(json.dumps(row) + "\n")
+    if not self.quiet:
+      print(progress_line(row, self.cfg.ppo.num_timesteps, self.done_before), flush=True)
+
+
+def _is_scalar(v):
+  try:
+    return math.isfinite(float(v))
+  except (TypeError, ValueError):
+    return False
+
+
+def progress_line(row, total, done_before):
+  """'steps 12.3M/196.6M (6%)  412k steps/s  ETA 7m40s  reward ...  v_deb ...'."""
+  steps, sps = row["env_steps"], row.get("training/sps", 0.0)
+  eta = (total - steps) / sps if sps > 0 else float("nan")
+  eta_txt = f"{int(eta // 60)}m{int(eta % 60):02d}s" if math.isfinite(eta) else "-"
+  return (f"steps {steps / 1e6:.2f}M/{total / 1e6:.2f}M ({100 * steps / total:.0f}%)  "
+          f"{sps / 1e3:.0f}k steps/s  ETA {eta_txt}  "
+          f"reward {row.get('eval/episode_reward', float('nan')):.1f}  "
+          f"v_deb {row.get('eval/episode_final/v_deb', float('nan')):.2e}  "
+          f"w_deb {row.get('eval/episode_final/w_deb', float('nan')):.2e}  "
+          f"level {row['curriculum_level']:.2f}")
+
+
+def run(args) -> pathlib.Path:
+  """Builds the config, trains with Brax PPO and returns the run directory."""
+  from detumble_jax import checkpoints, experiment  # pylint: disable=import-outside-toplevel
+
+  done_before, restore = 0, None
+  if args.resume:
+    run_dir = pathlib.Path(args.resume)
+    cfg = experiment.from_dict(checkpoints.read_config(run_dir))
+    step, tree, meta = checkpoints.latest(run_dir)
+    done_before, restore = int(meta["env_steps"]), tree
+  else:
+    cfg = experiment.load(args.exp)
+  for assignment in args.overrides:
+    experiment.apply_override(cfg, assignment)
+  if args.seed is not None:
+    cfg.ppo.seed = args.seed
+  experiment.validate(cfg)
+  remaining = cfg.ppo.num_timesteps - done_before
+  if not args.resume:
+    run_dir = prepare_run_dir(args.out, cfg.name)
+  if remaining <= 0:
+    print(f"run {run_dir} is already complete ({done_before} env steps)")
+    return run_dir
+  schedule(cfg, 0)
+  (run_dir / checkpoints.CONFIG_FILE).write_text(experiment.to_json(cfg))
+  schedule(cfg, done_before)
+  train_with_brax(cfg, run_dir, done_before, remaining, restore, args.quiet)
+  return run_dir
+
+
+def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
+  """ppo.train on DetumbleEnv with the fresh-reset wrapper; writes the curve at the end."""
+  enable_compile_cache()
+  from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints, plots  # pylint: disable=import-outside-toplevel
+  from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
+  from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
+
+  p = cfg.ppo
+  eval_cfg = cfg.env.copy_and_resolve_references()
+  eval_cfg.curriculum.fixed_level = 1.0  # evaluations use the full distribution
+  interval = p.num_timesteps / max(p.num_evals - 1, 1)
+  num_evals = max(2, math.ceil(remaining / interval) + 1)
+  recorder = Recorder(cfg, run_dir, done_before, quiet)
+  kwargs = {k: v for k, v in p.items() if k not in ("num_timesteps", "num_evals")}
+  ppo.train(
+      environment=DetumbleEnv(cfg.env), eval_env=DetumbleEnv(eval_cfg),
+      num_timesteps=remaining, num_evals=num_evals,
+      episode_length=cfg.env.timing.episode_steps, wrap_env_fn=wrap_for_training,
+      network_factory=network_factory(cfg.network),
+      restore_params=None if restore is None else checkpoints.tree_to_params(restore),
+      progress_fn=recorder.progress, policy_params_fn=recorder.save, **kwargs)
+  plots.training_curve(run_dir / "metrics.jsonl", run_dir / "training_curve.png")
+
+
+def main(argv=None) -> int:
+  """Entry point: one clear error line and exit code 2 on bad input."""
+  args = parse_args(sys.argv[1:] if argv is None else argv)
+  from detumble_jax import checkpoints, experiment, model  # pylint: disable=import-outside-toplevel
+  try:
+    run_dir = run(args)
+  except (experiment.ConfigError, checkpoints.CheckpointError, model.SceneError,
+          FileExistsError, PermissionError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+  except OSError as e:
+    print(f"error: {e.strerror or e}: {getattr(e, 'filename', '')}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+  print(f"run directory: {run_dir}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

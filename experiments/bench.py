@@ -1,0 +1,122 @@
+"""Benchmark: physics steps/s of jit(vmap(env.step)), end-to-end PPO env-steps/s, compile time.
+
+  python -m experiments.bench [--envs 1024 4096 16384] [--ppo-envs 4096 8192] [--out bench/]
+Writes bench/<device>-<date>.json with the device, commit, date and every figure.
+"""
+
+import argparse
+import datetime
+import json
+import pathlib
+import subprocess
+import sys
+import time
+
+
+def commit() -> str:
+  """The git commit of the working tree (with -dirty when modified)."""
+  try:
+    out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"],
+                         capture_output=True, text=True, check=True)
+    return out.stdout.strip()
+  except (OSError, subprocess.CalledProcessError):
+    return "unknown"
+
+
+def bench_physics(env, num_envs: int, steps: int) -> dict:
+  """Policy and physics steps/s of a scanned jit(vmap(env.step)) with random actions."""
+  import jax  # pylint: disable=import-outside-toplevel
+  from jax import numpy as jp  # pylint: disable=import-outside-toplevel
+
+  reset = jax.jit(jax.vmap(env.reset))
+
+  @jax.jit
+  def rollout(state, key):
+    def body(s, k):
+      a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
+      return jax.vmap(env.step)(s, a), ()
+    s, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+    return s
+
+  state = reset(jax.random.split(jax.random.PRNGKey(0), num_envs))
+  t = time.time()
+  compiled = rollout.lower(state, jax.random.PRNGKey(1)).compile()
+  compile_s = time.time() - t
+  jax.block_until_ready(compiled(state, jax.random.PRNGKey(2)))  # warm-up
+  t = time.time()
+  out = compiled(state, jax.random.PRNGKey(3))
+  jax.block_until_ready(out.obs)
+  run_s = time.time() - t
+  policy_sps = num_envs * steps / run_s
+  return {"num_envs": num_envs, "policy_steps_per_s": policy_sps,
+          "physics_steps_per_s": policy_sps * env.config.timing.substeps,
+          "compile_s": compile_s, "finite": bool(jp.all(jp.isfinite(out.obs)))}
+
+
+def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
+  """End-to-end PPO env-steps/s (steady epochs) and time to the first training step."""
+  from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
+  from detumble_jax import experiment, train  # pylint: disable=import-outside-toplevel
+  from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
+  from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
+
+  cfg = experiment.load("paper")
+  p = cfg.ppo
+  p.num_envs, p.batch_size = num_envs, num_envs // p.num_minibatches
+  for o in overrides:
+    experiment.apply_override(cfg, o)
+  per_iter = p.batch_size * p.num_minibatches * p.unroll_length
+  p.num_timesteps = per_iter * iterations
+  train.schedule(cfg, 0)
+  stamps = []
+  t0 = time.time()
+  ppo.train(environment=DetumbleEnv(cfg.env), num_timesteps=p.num_timesteps,
+            num_evals=iterations + 1, episode_length=cfg.env.timing.episode_steps,
+            wrap_env_fn=wrap_for_training, network_factory=train.network_factory(cfg.network),
+            run_evals=False, log_training_metrics=False,
+            progress_fn=lambda step, m: stamps.append((time.time() - t0, step, dict(m))),
+            **{k: v for k, v in p.items() if k not in ("num_timesteps", "num_evals")})
+  sps = [float(m["training/sps"]) for _, _, m in stamps if "training/sps" in m]
+  steady = sps[1:] or sps
+  return {"num_envs": num_envs, "iterations": iterations, "env_steps_per_iteration": per_iter,
+          "first_epoch_wall_s": stamps[0][0] if stamps else None,
+          "env_steps_per_s": sum(steady) / len(steady) if steady else None,
+          "env_steps_per_s_each_epoch": sps, "overrides": list(overrides)}
+
+
+def main(argv=None) -> int:
+  """Runs the benchmark and writes its JSON."""
+  p = argparse.ArgumentParser(prog="python -m experiments.bench")
+  p.add_argument("--envs", type=int, nargs="*", default=[1024, 4096, 16384])
+  p.add_argument("--physics-steps", type=int, default=100, help="policy steps per timing")
+  p.add_argument("--ppo-envs", type=int, nargs="*", default=[4096, 8192])
+  p.add_argument("--ppo-iterations", type=int, default=4)
+  p.add_argument("--set", dest="overrides", action="append", default=[])
+  p.add_argument("--out", default="bench")
+  args = p.parse_args(argv)
+  import jax  # pylint: disable=import-outside-toplevel
+  import detumble_jax  # pylint: disable=import-outside-toplevel
+  from detumble_jax import train  # pylint: disable=import-outside-toplevel
+  train.enable_compile_cache()
+  dev = jax.devices()[0]
+  env = detumble_jax.DetumbleEnv()
+  result = {"device": dev.device_kind, "platform": dev.platform, "device_count": jax.device_count(),
+            "commit": commit(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
+            "jax": jax.__version__, "physics": [], "ppo": []}
+  out = pathlib.Path(args.out)
+  out.mkdir(parents=True, exist_ok=True)
+  name = f"{dev.device_kind.replace(' ', '_')}-{datetime.date.today().isoformat()}.json"
+  for n in args.envs:
+    result["physics"].append(bench_physics(env, n, args.physics_steps))
+    print(json.dumps(result["physics"][-1]), flush=True)
+  for n in args.ppo_envs:
+    result["ppo"].append(bench_ppo(n, args.ppo_iterations, args.overrides))
+    print(json.dumps(result["ppo"][-1]), flush=True)
+    (out / name).write_text(json.dumps(result, indent=2))
+  (out / name).write_text(json.dumps(result, indent=2))
+  print(f"wrote {out / name}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,19 @@
+"""A few seconds of training on the CPU, for tests: tiny batches, short episodes."""
+
+from ml_collections import config_dict
+
+from experiments import paper
+
+
+def config() -> config_dict.ConfigDict:
+  """The paper experiment shrunk until it runs in seconds."""
+  c = paper.config()
+  c.name = "smoke"
+  c.env.timing.episode_steps = 20
+  c.network.policy_hidden = (32, 32)
+  c.network.value_hidden = (32, 32)
+  c.ppo.update(dict(
+      num_timesteps=2 * 8 * 4 * 4, num_envs=8, unroll_length=4, batch_size=4,
+      num_minibatches=2, num_updates_per_batch=1,
+      num_evals=3, num_eval_envs=4))
+  return c

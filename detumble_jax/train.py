@@ -171,7 +171,7 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
   """ppo.train on DetumbleEnv with the fresh-reset wrapper; writes the curve at the end."""
   enable_compile_cache()
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
-  from detumble_jax import checkpoints, plots  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
   from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
   from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
 
@@ -189,7 +189,11 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
       network_factory=network_factory(cfg.network),
       restore_params=None if restore is None else checkpoints.tree_to_params(restore),
       progress_fn=recorder.progress, policy_params_fn=recorder.save, **kwargs)
-  plots.training_curve(run_dir / "metrics.jsonl", run_dir / "training_curve.png")
+  try:
+    from detumble_jax import plots  # pylint: disable=import-outside-toplevel
+    plots.training_curve(run_dir / "metrics.jsonl", run_dir / "training_curve.png")
+  except (ImportError, OSError, ValueError) as e:  # the results stand without the figure
+    print(f"warning: training curve not written: {e}", file=sys.stderr)
 
 
 def main(argv=None) -> int:

@@ -37,9 +37,11 @@ def default_config() -> config_dict.ConfigDict:
   ))
 
   c.action = config_dict.ConfigDict(dict(
-      # rad per 20 ms policy step: 0.02 rad / 0.02 s = 1.0 rad/s, below the Gen3's
-      # slowest joint speed limit (1.2218 rad/s for J5-J7).
-      dq_max=0.02,
+      # rad per 20 ms policy step: at most 0.25 rad/s of commanded joint motion, a fifth
+      # of the Gen3's slowest speed limit (1.2218 rad/s, J5-J7). The arms only need slow
+      # compliant motion here; at 0.02 rad (1 rad/s) the first H100 run's exploration
+      # noise shook the grasped target at ~0.3 m/s, 30 times the initial speeds.
+      dq_max=0.005,
       # first-order wrench filter F_t = kappa F* + (1 - kappa) F_{t-1}, per policy step:
       # kappa 0.2 is a time constant of -dt / ln(1 - kappa) = 0.09 s, a thruster/wheel lag.
       kappa=0.2,

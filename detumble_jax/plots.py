@@ -16,7 +16,7 @@ def read_jsonl(path):
 
 def training_curve(metrics_path, png_path):
   """Episode reward, final residual speeds and curriculum level against env steps."""
-  rows = read_jsonl(metrics_path)
+  rows = [r for r in read_jsonl(metrics_path) if r.get("source", "eval") == "eval"]
   steps = [r["env_steps"] / 1e6 for r in rows]
   fig, ax = plt.subplots(1, 3, figsize=(15, 4))
   ax[0].plot(steps, [r.get("eval/episode_reward", float("nan")) for r in rows])
@@ -30,4 +30,38 @@ def training_curve(metrics_path, png_path):
   ax[2].set(xlabel="env steps (M)", ylabel="curriculum level")
   fig.tight_layout()
   fig.savefig(png_path, dpi=100)
+  plt.close(fig)
+
+
+def _components(ax, time, vectors, title, ylabel):
+  """x, y, z components of a signal on one axis: (T+1, 3) samples, or (T, 3) held per step."""
+  for i, name in enumerate("xyz"):
+    if len(vectors) == len(time) - 1:  # piecewise constant over [t_k, t_k+1)
+      ax.stairs(vectors[:, i], time, baseline=None, label=name)
+    else:
+      ax.plot(time, vectors[:, i], label=name)
+  ax.set(title=title, xlabel="time (s)", ylabel=ylabel)
+  ax.grid(alpha=0.3)
+  ax.legend()
+
+
+def velocity_figure(time, v_deb, w_deb, v_base, w_base, png_path):
+  """Fig. 2: linear and angular velocity components (world, at the CoMs) of target and base."""
+  fig, ax = plt.subplots(2, 2, figsize=(12, 7), sharex=True)
+  _components(ax[0, 0], time, v_deb, "target debris, linear", "v (m/s)")
+  _components(ax[0, 1], time, w_deb, "target debris, angular", "omega (rad/s)")
+  _components(ax[1, 0], time, v_base, "base platform, linear", "v (m/s)")
+  _components(ax[1, 1], time, w_base, "base platform, angular", "omega (rad/s)")
+  fig.tight_layout()
+  fig.savefig(png_path, dpi=100, format="png")
+  plt.close(fig)
+
+
+def wrench_figure(time, wrench, png_path):
+  """Fig. 3: base thrust forces (N) and wheel torques (N m), base frame; time has T+1 edges."""
+  fig, ax = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+  _components(ax[0], time, wrench[:, 0:3], "thrusters", "force (N)")
+  _components(ax[1], time, wrench[:, 3:6], "reaction wheels", "torque (N m)")
+  fig.tight_layout()
+  fig.savefig(png_path, dpi=100, format="png")
   plt.close(fig)

@@ -53,7 +53,8 @@ def network_factory(net):
       ppo_networks.make_ppo_networks,
       policy_hidden_layer_sizes=tuple(net.policy_hidden),
       value_hidden_layer_sizes=tuple(net.value_hidden),
-      activation=getattr(jax.nn, net.activation))
+      activation=getattr(jax.nn, net.activation),
+      init_noise_std=net.init_noise_std)
 
 
 def prepare_run_dir(out, exp_name) -> pathlib.Path:
@@ -104,12 +105,20 @@ class Recorder:
     checkpoints.save(self.mngr, steps, params, meta)
 
   def progress(self, current_step, metrics):
-    """progress_fn: one JSON line per evaluation and a progress line with steps/s and ETA."""
+    """progress_fn: one JSON line per evaluation (or training log) and a progress line."""
     steps = self.done_before + int(current_step)
     elapsed = time.time() - self.t0
+    if any(k.startswith("episode/") for k in metrics):  # Brax's training-episode logger
+      row = {"source": "train", "env_steps": steps, "wall_s": elapsed,
+             "curriculum_level": level_at(self.cfg, steps)}
+      row.update({k: float(v) for k, v in metrics.items() if _is_scalar(v)})
+      with open(self.run_dir / "metrics.jsonl", "a") as f:
+        f.write(json.dumps(row) + "\n")
+      return
     if current_step > 0 and self.first_step_time is None:
       self.first_step_time = elapsed
-    row = {"env_steps": steps, "wall_s": elapsed, "curriculum_level": level_at(self.cfg, steps)}
+    row = {"source": "eval", "env_steps": steps, "wall_s": elapsed,
+           "curriculum_level": level_at(self.cfg, steps)}
     row.update({k: float(v) for k, v in metrics.items() if _is_scalar(v)})
     with open(self.run_dir / "metrics.jsonl", "a") as f:
       f.write(json.dumps(row) + "\n")
@@ -188,7 +197,8 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
       episode_length=cfg.env.timing.episode_steps, wrap_env_fn=wrap_for_training,
       network_factory=network_factory(cfg.network),
       restore_params=None if restore is None else checkpoints.tree_to_params(restore),
-      progress_fn=recorder.progress, policy_params_fn=recorder.save, **kwargs)
+      progress_fn=recorder.progress, policy_params_fn=recorder.save,
+      log_training_metrics=True, training_metrics_steps=int(interval), **kwargs)
   try:
     from detumble_jax import plots  # pylint: disable=import-outside-toplevel
     plots.training_curve(run_dir / "metrics.jsonl", run_dir / "training_curve.png")

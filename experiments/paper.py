@@ -1,19 +1,31 @@
 """The paper's experiment (section III-A and the appendix), mapped onto Brax PPO.
 
 Isaac Lab's "2000 iterations" (rsl_rl): each iteration collects 24 steps from every env,
-then runs 5 epochs of 4 minibatches. In Brax's terms, with num_envs = 4096:
+then runs 5 epochs of 4 minibatches. In Brax's terms, with the paper's 4096 envs:
   batch_size * num_minibatches = 1024 * 4 = 4096 unrolls = one 24-step unroll per env,
   so one Brax training step = 4096 x 24 = 98,304 env steps = one rsl_rl iteration;
-  num_timesteps = 2000 x 98,304 = 196,608,000 env steps; num_updates_per_batch = 5.
+  num_timesteps = 2000 x 98,304 = 196.6 M env steps; num_updates_per_batch = 5.
+What we run (faster on one H100, same minibatch size of 1024 x 24 samples):
+  16384 envs, batch_size 1024 x 16 minibatches = one 24-step unroll per env per
+  iteration = 393,216 env steps; 300 iterations = 118 M env steps, 5 epochs each
+  (24,000 minibatch updates against the paper's 40,000). The paper's own mapping:
+  `--set ppo.num_envs=4096 --set ppo.batch_size=1024 --set ppo.num_minibatches=4
+  --set ppo.num_timesteps=196608000`.
+
+Tuned where the paper is silent (first H100 run, 2026-12-14: lr 3e-4 fixed gave
+KL 0.044 per update and a drifting deterministic policy): rsl_rl's adaptive-KL
+learning rate (1e-3 start, desired KL 0.01), init_noise_std 0.5 (at 1.0 the arms'
+random joint deltas shake the grasped target at ~0.3 m/s), entropy 1e-3.
 """
 
 from ml_collections import config_dict
 
 from detumble_jax.config import default_config
 
-NUM_ENVS = 4096
+NUM_ENVS = 16384
 UNROLL = 24
-ITERATIONS = 2000
+MINIBATCHES = 16
+ITERATIONS = 300
 
 
 def config() -> config_dict.ConfigDict:
@@ -23,16 +35,19 @@ def config() -> config_dict.ConfigDict:
   c.env = default_config()
   c.env.curriculum.fixed_level = -1.0  # the curriculum of section III-A
   c.network = config_dict.ConfigDict(dict(
-      policy_hidden=(256, 256, 256), value_hidden=(256, 256, 256), activation="tanh"))
+      policy_hidden=(256, 256, 256), value_hidden=(256, 256, 256), activation="tanh",
+      init_noise_std=0.5))
   c.ppo = config_dict.ConfigDict(dict(
       num_timesteps=ITERATIONS * NUM_ENVS * UNROLL,
       num_envs=NUM_ENVS,
       unroll_length=UNROLL,
-      batch_size=NUM_ENVS // 4,
-      num_minibatches=4,
+      batch_size=NUM_ENVS // MINIBATCHES,
+      num_minibatches=MINIBATCHES,
       num_updates_per_batch=5,
       action_repeat=1,
-      learning_rate=3e-4,
+      learning_rate=1e-3,
+      learning_rate_schedule="ADAPTIVE_KL",
+      desired_kl=0.01,
       entropy_cost=1e-3,
       discounting=0.99,
       gae_lambda=0.95,

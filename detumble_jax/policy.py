@@ -1,0 +1,186 @@
+"""Policies for the CPU replayer, NumPy only: a PPO checkpoint's MLP, zero, the baseline hook.
+
+A PPO action is Brax's deterministic one (make_inference_fn(..., deterministic=True)):
+  x = (obs - mean) / std        running_statistics.normalize; ppo.train passes no
+                                max_abs_value, so there is no clipping (identity when
+                                ppo.normalize_observations is off)
+  logits = MLP(x)               Dense layers hidden_0 .. hidden_n, the config's activation
+                                after each but the last (networks.MLP)
+  action = tanh(loc)            loc, scale = split(logits, 2): the mode of 'tanh_normal'
+"""
+
+import numpy as np
+
+from detumble_jax.control import N_JOINTS, N_WRENCH
+from detumble_jax.observe import OBS_SIZE
+
+ACTION_SIZE = N_JOINTS + N_WRENCH
+KINDS = ("ppo", "baseline", "zero")
+
+
+class PolicyError(ValueError):
+  """A policy that cannot be built (unknown kind, missing module, bad parameters)."""
+
+
+def _relu(x):
+  return np.maximum(x, 0.0)
+
+
+def _elu(x):
+  return np.where(x > 0, x, np.expm1(np.minimum(x, 0.0)))
+
+
+def _sigmoid(x):
+  return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+def _swish(x):
+  return x * _sigmoid(x)
+
+
+def _softplus(x):
+  return np.logaddexp(x, 0.0)
+
+
+def _gelu(x):
+  # jax.nn.gelu's default, approximate=True
+  return 0.5 * x * (1.0 + np.tanh(np.sqrt(2.0 / np.pi) * (x + 0.044715 * x ** 3)))
+
+
+def _leaky_relu(x):
+  return np.where(x >= 0, x, 0.01 * x)
+
+
+# jax.nn names, as the config's network.activation spells them
+ACTIVATIONS = {"tanh": np.tanh, "relu": _relu, "elu": _elu, "sigmoid": _sigmoid,
+               "swish": _swish, "silu": _swish, "softplus": _softplus, "gelu": _gelu,
+               "leaky_relu": _leaky_relu}
+
+
+def normalize(obs, mean, std):
+  """Brax's running_statistics.normalize without max_abs_value: (obs - mean) / std."""
+  return (obs - mean) / std
+
+
+def mlp(x, layers, activation):
+  """Dense layers (kernel, bias); the activation after every layer but the last."""
+  for i, (kernel, bias) in enumerate(layers):
+    x = x @ kernel + bias
+    if i < len(layers) - 1:
+      x = activation(x)
+  return x
+
+
+def tanh_mode(logits):
+  """The mode of Brax's tanh_normal distribution: tanh of the loc half of the logits."""
+  return np.tanh(logits[..., : logits.shape[-1] // 2])
+
+
+class MlpPolicy:
+  """A deterministic Brax PPO policy held as float32 NumPy arrays (picklable)."""
+
+  def __init__(self, layers, mean, std, activation, step=None):
+    if activation not in ACTIVATIONS:
+      raise PolicyError(f"activation {activation!r} has no NumPy version; "
+                        f"known: {', '.join(sorted(ACTIVATIONS))}")
+    self.layers = [(np.asarray(k, np.float32), np.asarray(b, np.float32)) for k, b in layers]
+    self.mean = np.asarray(mean, np.float32)
+    self.std = np.asarray(std, np.float32)
+    self.activation = activation
+    self.step = step
+
+  def __call__(self, obs):
+    x = normalize(np.asarray(obs, np.float32), self.mean, self.std)
+    return tanh_mode(mlp(x, self.layers, ACTIVATIONS[self.activation]))
+
+
+class ZeroPolicy:
+  """All-zero actions: servos hold the current joint angles, no base wrench."""
+
+  def __call__(self, obs):
+    return np.zeros(ACTION_SIZE)
+
+
+def _setting(cfg, dotted):
+  """A config value by dotted name; PolicyError if the saved config lacks it."""
+  node = cfg
+  for part in dotted.split("."):
+    try:
+      node = node[part]
+    except (KeyError, TypeError, AttributeError) as e:
+      raise PolicyError(f"the run's config has no {dotted}") from e
+  return node
+
+
+def _layers(policy_tree, hidden):
+  """[(kernel, bias)] of hidden_0 .. hidden_n, checked against the config's layer sizes."""
+  params = policy_tree.get("params", {}) if isinstance(policy_tree, dict) else {}
+  sizes = [OBS_SIZE] + list(hidden) + [2 * ACTION_SIZE]
+  layers = []
+  for i in range(len(sizes) - 1):
+    layer = params.get(f"hidden_{i}")
+    if layer is None or "kernel" not in layer or "bias" not in layer:
+      raise PolicyError(f"policy parameters lack layer hidden_{i}")
+    kernel, bias = np.asarray(layer["kernel"]), np.asarray(layer["bias"])
+    if kernel.shape != (sizes[i], sizes[i + 1]) or bias.shape != (sizes[i + 1],):
+      raise PolicyError(f"policy layer hidden_{i} has shape {kernel.shape}, the config "
+                        f"says {(sizes[i], sizes[i + 1])}")
+    layers.append((kernel, bias))
+  if f"hidden_{len(layers)}" in params:
+    raise PolicyError(f"policy has more layers than network.policy_hidden = {list(hidden)}")
+  return layers
+
+
+def from_tree(tree, cfg, step=None):
+  """An MlpPolicy from a checkpoint tree (checkpoints.params_to_tree) and the run config."""
+  layers = _layers(tree.get("policy"), _setting(cfg, "network.policy_hidden"))
+  if _setting(cfg, "ppo.normalize_observations"):
+    norm = tree.get("normalizer") or {}
+    if "mean" not in norm or "std" not in norm:
+      raise PolicyError("checkpoint has no observation normaliser mean/std")
+    mean, std = np.asarray(norm["mean"]), np.asarray(norm["std"])
+    if mean.shape != (OBS_SIZE,) or std.shape != (OBS_SIZE,):
+      raise PolicyError(f"normaliser has shape {mean.shape}, expected ({OBS_SIZE},)")
+  else:
+    mean, std = np.zeros(OBS_SIZE), np.ones(OBS_SIZE)
+  return MlpPolicy(layers, mean, std, _setting(cfg, "network.activation"), step)
+
+
+def load_policy(checkpoint_dir):
+  """The newest checkpoint of a run directory as a NumPy obs(66,) -> action(20,) callable."""
+  # Orbax (and so JAX) only here, at load time; the returned policy is NumPy only.
+  from detumble_jax import checkpoints, experiment  # pylint: disable=import-outside-toplevel
+  cfg = experiment.from_dict(checkpoints.read_config(checkpoint_dir))
+  try:
+    step, tree, _ = checkpoints.latest(checkpoint_dir)
+  except checkpoints.CheckpointError:
+    raise
+  except Exception as e:  # orbax raises many types for a damaged directory
+    raise checkpoints.CheckpointError(
+        f"checkpoints of {checkpoint_dir} are unreadable: {type(e).__name__}: {e}") from e
+  return from_tree(tree, cfg, step)
+
+
+def _baseline(cfg, mj_model):
+  """The classical controller of detumble_jax.baseline (written separately)."""
+  try:
+    from detumble_jax import baseline  # pylint: disable=import-outside-toplevel
+  except ModuleNotFoundError as e:
+    if e.name != "detumble_jax.baseline":
+      raise
+    raise PolicyError("--policy baseline needs detumble_jax/baseline.py with "
+                      "make_baseline(cfg, mj_model), which this checkout does not have") from e
+  return baseline.make_baseline(cfg, mj_model)
+
+
+def make_policy(kind, cfg, mj_model, ppo=None):
+  """The obs -> action callable of a kind; 'ppo' returns the loaded MlpPolicy `ppo`."""
+  if kind == "ppo":
+    if ppo is None:
+      raise PolicyError("--policy ppo needs a checkpoint")
+    return ppo
+  if kind == "zero":
+    return ZeroPolicy()
+  if kind == "baseline":
+    return _baseline(cfg, mj_model)
+  raise PolicyError(f"unknown policy {kind!r}; choose from {', '.join(KINDS)}")

@@ -1,0 +1,286 @@
+"""The MJX env's episode on C MuJoCo (NumPy only, no JAX): 200 Hz physics, 50 Hz policy.
+
+One policy step is DetumbleEnv.step: actuator_controls, substeps mj_step, read_kinematics,
+reward_terms, the unstable check and observation, all the same array functions. The state
+starts as DetumbleEnv.reset_from_draw: the capture keyframe, the target moving with the
+draw's v0, w0 (world, at its CoM) and carrying the draw's mass, inertia and CoM.
+
+Arrays of an episode (T = steps): states at t_0 .. t_T have T+1 rows, per-step quantities
+(what acted during [t_k, t_k+1) and what the step returned) T rows. Rows after an unstable
+stop are NaN.
+"""
+
+import contextlib
+import types
+
+import mujoco
+import numpy as np
+
+from detumble_jax import control, initial, model as model_lib, observe, rewards
+from detumble_jax.arrays import free_joint_qvel
+
+# MuJoCo resets the data (and warns) on a non-finite or huge qpos/qvel/qacc or ctrl;
+# any of these in an episode marks it unstable, as a NaN state would in MJX.
+BAD_STATE_WARNINGS = tuple(int(w) for w in (
+    mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADCTRL))
+
+
+def _namespace(d):
+  return types.SimpleNamespace(**{k: _namespace(v) if isinstance(v, dict) else v
+                                  for k, v in d.items()})
+
+
+def plain(cfg):
+  """An env config (ConfigDict or dict) as nested namespaces: fast reads in the step loop."""
+  if isinstance(cfg, types.SimpleNamespace):
+    return cfg
+  return _namespace(cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg))
+
+
+def subtree_masses(body_mass, parent):
+  """Each body's subtree mass (kg), MuJoCo's body_subtreemass (parents precede children)."""
+  total = np.array(body_mass, dtype=np.float64)
+  for i in range(len(total) - 1, 0, -1):
+    total[parent[i]] += total[i]
+  return total
+
+
+def unstable(qpos, qvel, kin, idx, term):
+  """NumPy twin of env.unstable (which is jax.numpy only): non-finite or implausibly fast."""
+  if not (np.isfinite(qpos).all() and np.isfinite(qvel).all()):
+    return True
+  # squared norms against squared limits: the same test, without the square roots
+  speed2 = max(kin.v_base @ kin.v_base, kin.v_deb @ kin.v_deb)
+  rate2 = max(kin.w_base @ kin.w_base, kin.w_deb @ kin.w_deb)
+  joint = np.abs(qvel[idx.arm_qvel]).max()
+  return bool(speed2 > term.max_body_speed ** 2 or rate2 > term.max_body_rate ** 2
+              or joint > term.max_joint_speed)
+
+
+def _ignore(_message):
+  pass
+
+
+@contextlib.contextmanager
+def quiet_warnings():
+  """No MuJoCo warning printout or MUJOCO_LOG.TXT; d.warning still counts them."""
+  old = mujoco.get_mju_user_warning()
+  mujoco.set_mju_user_warning(_ignore)
+  try:
+    yield
+  finally:
+    mujoco.set_mju_user_warning(old)
+
+
+def _general_frames(m, body):
+  """Marks a body's inertial, geom and site frames as not coinciding with the body frame."""
+  none = int(mujoco.mjtSameFrame.mjSAMEFRAME_NONE)
+  m.body_sameframe[body] = none
+  m.geom_sameframe[m.geom_bodyid == body] = none
+  m.site_sameframe[m.site_bodyid == body] = none
+
+
+def load_model(cfg):
+  """The scene with the target compiled as a general body, checked against the config.
+
+  MuJoCo compiles a free body whose CoM is its frame origin as 'simple': a constant
+  diagonal mass matrix (dof_M0), a sparsity without the rotation-translation coupling,
+  and xipos = xpos (body_sameframe). MJX uses none of these shortcuts, and they would
+  silently drop the per-episode mass, inertia and CoM written into the C model, so the
+  target is compiled with simple = 0 (identical otherwise) and its frames marked general.
+  """
+  model_lib.load_model(cfg)  # raises SceneError where the scene and the config disagree
+  spec = mujoco.MjSpec.from_file(str(model_lib.scene_path(cfg.scene)))
+  spec.body("target").simple = 0
+  m = spec.compile()
+  model_lib.check_model(m, cfg)
+  _general_frames(m, m.body("target").id)
+  return m
+
+
+class Replayer:
+  """The scene in C MuJoCo (one MjModel and MjData) and the static data the loop reads."""
+
+  def __init__(self, cfg):
+    self.cfg = plain(cfg)
+    self.model = load_model(self.cfg)
+    self.data = mujoco.MjData(self.model)
+    self.idx = model_lib.scene_index(self.model)
+    self.nominal_inertia = model_lib.nominal_target_inertia(self.model)
+    self.nominal_ipos = np.array(self.model.body_ipos[self.idx.target_body])
+    self.base_com = model_lib.base_com(self.model)
+    self.policy_dt = self.cfg.timing.physics_dt * self.cfg.timing.substeps
+
+  def draw(self, u, level=1.0):
+    """initial.draw_target of 13 uniforms at a curriculum level."""
+    return initial.draw_target(np.asarray(u, np.float64), level, self.nominal_inertia, self.cfg)
+
+  def nominal(self, v0, w0):
+    """initial.nominal_draw: the scene's target with the given initial velocities."""
+    return initial.nominal_draw(np.asarray(v0, np.float64), np.asarray(w0, np.float64),
+                                self.nominal_inertia, self.cfg)
+
+  def kinematics(self, target_com):
+    """observe.read_kinematics of the current C MuJoCo state."""
+    d = self.data
+    return observe.read_kinematics(d.qpos, d.qvel, self.idx, self.base_com,
+                                   self.nominal_ipos + target_com)
+
+
+@contextlib.contextmanager
+def target_params(rp, draw):
+  """The model carries the draw's target mass, inertia and CoM; restored on exit.
+
+  As DetumbleEnv.target_model; body_subtreemass follows the mass (MJX derives it from
+  body_mass, C MuJoCo reads it for the subtree CoM), body_invweight0 stays, as in MJX.
+  """
+  m, t = rp.model, rp.idx.target_body
+  saved = [np.array(a) for a in (m.body_mass, m.body_inertia, m.body_ipos, m.body_subtreemass)]
+  try:
+    m.body_mass[t] = draw.mass
+    m.body_inertia[t] = draw.inertia
+    m.body_ipos[t] = rp.nominal_ipos + draw.com
+    m.body_subtreemass[:] = subtree_masses(m.body_mass, m.body_parentid)
+    yield
+  finally:
+    m.body_mass[:], m.body_inertia[:], m.body_ipos[:], m.body_subtreemass[:] = saved
+
+
+def initial_state(rp, draw):
+  """DetumbleEnv.initial_data in the C data: keyframe, target qvel from the draw, t = 0."""
+  m, d, idx = rp.model, rp.data, rp.idx
+  mujoco.mj_resetDataKeyframe(m, d, idx.keyframe)
+  d.qvel[:] = 0.0
+  d.time = 0.0
+  quat = np.array(d.qpos[idx.target_qpos[3:7]])
+  d.qvel[idx.target_qvel] = free_joint_qvel(
+      np.asarray(draw.v0, np.float64), np.asarray(draw.w0, np.float64), quat,
+      rp.nominal_ipos + np.asarray(draw.com, np.float64))
+  mujoco.mj_forward(m, d)
+
+
+def momentum(m, d):
+  """Total linear momentum (kg m/s) and angular momentum about the system CoM (kg m^2/s)."""
+  mujoco.mj_forward(m, d)
+  mujoco.mj_subtreeVel(m, d)
+  return d.subtree_linvel[0] * m.body_subtreemass[0], np.array(d.subtree_angmom[0])
+
+
+def _bad_state(d):
+  """True once MuJoCo has met (and reset) a non-finite state in this episode."""
+  return any(d.warning[w].number for w in BAD_STATE_WARNINGS)
+
+
+def _substeps(m, d, n, arm_qvel, servo, dt):
+  """n physics steps; returns the arm work sum_j |tau_j qdot_j| dt over them (J)."""
+  work = 0.0
+  for _ in range(n):
+    qdot = d.qvel[arm_qvel]
+    mujoco.mj_step(m, d)
+    # actuator_force is computed from the same pre-step state as qdot
+    work += float(np.abs(d.actuator_force[servo] * qdot).sum())
+  return work * dt
+
+
+def _records(steps, nq, nv):
+  """NaN-filled arrays of one episode."""
+  nan = lambda *shape: np.full(shape, np.nan)
+  rec = {k: nan(steps + 1, 3) for k in ("v_deb", "w_deb", "v_base", "w_base")}
+  rec.update(qpos=nan(steps + 1, nq), qvel=nan(steps + 1, nv),
+             joint_velocity=nan(steps + 1, control.N_JOINTS),
+             obs=nan(steps + 1, observe.OBS_SIZE),
+             action=nan(steps, control.N_JOINTS + control.N_WRENCH),
+             wrench=nan(steps, control.N_WRENCH), joint_torque=nan(steps, control.N_JOINTS),
+             arm_work=nan(steps), reward=nan(steps), collisions=nan(steps),
+             unstable=np.zeros(steps, bool))
+  rec.update({f"reward/{t}": nan(steps) for t in rewards.TERMS})
+  return rec
+
+
+def _store_state(rec, k, d, kin, obs):
+  """Row k of the state arrays."""
+  rec["v_deb"][k], rec["w_deb"][k] = kin.v_deb, kin.w_deb
+  rec["v_base"][k], rec["w_base"][k] = kin.v_base, kin.w_base
+  rec["qpos"][k], rec["qvel"][k] = d.qpos, d.qvel
+  rec["joint_velocity"][k] = kin.qdot
+  rec["obs"][k] = obs
+
+
+def _store_step(rec, k, action, ctrl, tau, work, terms, reward, n_col):
+  """Row k of the per-step arrays."""
+  rec["action"][k], rec["wrench"][k] = action, ctrl[control.N_JOINTS:]
+  rec["joint_torque"][k], rec["arm_work"][k] = tau, work
+  rec["reward"][k], rec["collisions"][k] = reward, n_col
+  for name, value in terms.items():
+    rec[f"reward/{name}"][k] = value
+
+
+def _loop(rp, draw, policy, noise, steps, rec):
+  """The policy steps of DetumbleEnv.step; returns the number done."""
+  cfg, m, d, idx = rp.cfg, rp.model, rp.data, rp.idx
+  com = np.asarray(draw.com, np.float64)
+  dt, n_sub = cfg.timing.physics_dt, cfg.timing.substeps
+  kin = rp.kinematics(com)
+  prev_action = np.zeros(control.N_JOINTS + control.N_WRENCH)
+  unit_wrench = np.zeros(control.N_WRENCH)
+  base_twist = np.concatenate([kin.v_base, kin.w_base])
+  obs = observe.sanitize(observe.observation(kin, np.zeros(6), noise[0], prev_action, cfg))
+  _store_state(rec, 0, d, kin, obs)
+  for k in range(steps):
+    action = np.asarray(policy(obs), np.float64)
+    ctrl, unit_wrench = control.actuator_controls(d.qpos[idx.arm_qpos], action, unit_wrench, cfg)
+    d.ctrl[:] = ctrl
+    work = _substeps(m, d, n_sub, idx.arm_qvel, idx.servo_actuators, dt)
+    sim_bad = _bad_state(d)
+    kin = rp.kinematics(com)
+    a = np.clip(action, -1.0, 1.0)
+    n_col = model_lib.colliding_pairs_cpu(m, d)
+    tau = np.array(d.actuator_force[idx.servo_actuators])
+    terms = rewards.reward_terms(kin, tau, a, prev_action, unit_wrench, n_col, cfg.reward)
+    bad = sim_bad or unstable(d.qpos, d.qvel, kin, idx, cfg.termination)
+    obs = observe.sanitize(observe.observation(kin, base_twist, noise[k + 1], a, cfg))
+    reward = 0.0 if bad else float(rewards.total_reward(terms))
+    _store_step(rec, k, action, ctrl, tau, work, terms, reward, n_col)
+    if not sim_bad:
+      _store_state(rec, k + 1, d, kin, obs)
+    if bad:
+      rec["unstable"][k] = True
+      return k + 1
+    prev_action, base_twist = a, np.concatenate([kin.v_base, kin.w_base])
+  return steps
+
+
+def run_episode(rp, draw, policy, noise, steps=None):
+  """One episode from a TargetDraw; noise is (steps+1, 6) standard normals, one per observation.
+
+  policy maps the 66-float observation to 20 actions. Returns the arrays described in the
+  module docstring plus time (s), steps done, the draw, and the coupled system's momentum
+  at the start and the end (p0, L0, p_final, L_final, v_com_final; NaN when unstable).
+  """
+  steps = rp.cfg.timing.episode_steps if steps is None else int(steps)
+  noise = np.asarray(noise, np.float64)
+  if noise.shape != (steps + 1, 6):
+    raise ValueError(f"noise has shape {noise.shape}, expected {(steps + 1, 6)}")
+  m, d = rp.model, rp.data
+  rec = _records(steps, m.nq, m.nv)
+  with quiet_warnings(), target_params(rp, draw):
+    initial_state(rp, draw)
+    p0, l0 = momentum(m, d)
+    mass_total = float(m.body_subtreemass[0])
+    done = _loop(rp, draw, policy, noise, steps, rec)
+    stable = not rec["unstable"].any()
+    p1, l1 = momentum(m, d) if stable else (np.full(3, np.nan), np.full(3, np.nan))
+  rec.update(
+      time=np.arange(steps + 1) * rp.policy_dt, steps=done, mass_total=mass_total,
+      p0=p0, L0=l0, p_final=p1, L_final=l1, v_com_final=p1 / mass_total,
+      v0=np.asarray(draw.v0, np.float64), w0=np.asarray(draw.w0, np.float64),
+      target_mass=float(draw.mass), target_inertia=np.asarray(draw.inertia, np.float64),
+      target_com=np.asarray(draw.com, np.float64))
+  return rec
+
+
+def open_loop(actions):
+  """A policy that plays a fixed (T, 20) action sequence, ignoring the observation."""
+  it = iter(np.asarray(actions, np.float64))
+  return lambda obs: next(it)

@@ -1,0 +1,60 @@
+"""Curriculum level over training, and fresh initial states across auto-resets."""
+
+import jax
+from jax import numpy as jp
+import numpy as np
+import pytest
+
+from detumble_jax import DetumbleEnv, default_config, initial, wrap_for_training
+
+
+def schedule_config(total_steps_per_env):
+  c = default_config()
+  c.curriculum.fixed_level = -1.0
+  c.curriculum.total_steps_per_env = total_steps_per_env
+  return c
+
+
+@pytest.mark.parametrize("fraction, level", [(0.0, 0.0), (0.35, 0.5), (0.70, 1.0), (1.0, 1.0)])
+def test_level_at_fractions_of_training(fraction, level):
+  cfg = schedule_config(1000)
+  assert float(initial.curriculum_level(fraction * 1000, cfg)) == pytest.approx(level)
+  assert float(initial.curriculum_level(jp.asarray(fraction * 1000), cfg)) == pytest.approx(level)
+
+
+def test_fixed_level_overrides_schedule():
+  cfg = default_config()
+  cfg.curriculum.fixed_level = 0.25
+  assert float(initial.curriculum_level(10**6, cfg)) == 0.25
+
+
+def test_draw_scales_velocities_by_level():
+  cfg = default_config()
+  u = np.full(initial.N_UNIFORMS, 1.0)  # the top of every range
+  d = initial.draw_target(u, 0.5, np.ones(3), cfg)
+  np.testing.assert_allclose(d.v0, 0.5 * cfg.initial.v_max)
+  np.testing.assert_allclose(d.w0, 0.5 * cfg.initial.w_max)
+  assert d.mass == pytest.approx(cfg.platform.target_mass * (1 + cfg.initial.mass_scale))
+  np.testing.assert_allclose(d.com, cfg.initial.com_offset)
+
+
+def test_auto_reset_draws_fresh_states_and_carries_progress():
+  """Episodes of 3 steps in 4 slots: each new episode differs, the level keeps rising."""
+  episode, n_envs = 3, 4
+  env = DetumbleEnv(schedule_config(total_steps_per_env=20))
+  wrapped = wrap_for_training(env, episode_length=episode)
+  reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
+  state = reset(jax.random.split(jax.random.PRNGKey(0), n_envs))
+  firsts, levels = [], []
+  for t in range(4 * episode):
+    state = step(state, jp.zeros((n_envs, 20)))
+    if (t + 1) % episode == 0:  # the state after an auto-reset is a fresh episode
+      firsts.append(np.asarray(state.pipeline_state.qvel[:, env.index.target_qvel]))
+      levels.append(np.asarray(state.metrics["curriculum_level"]))
+  np.testing.assert_array_equal(np.asarray(state.info["progress"]), 4 * episode)
+  for a, b in zip(firsts, firsts[1:]):
+    assert np.all(np.abs(a - b).max(axis=1) > 0), "a slot replayed its previous initial state"
+  assert np.all(np.diff(np.stack(levels), axis=0) > 0)
+  # the fresh episode's target speed is bounded by its slot's level
+  v = np.abs(firsts[-1][:, :3]).max(axis=1)
+  assert np.all(v > 0)

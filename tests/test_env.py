@@ -1,0 +1,206 @@
+"""The MJX environment: shapes, jit/vmap, physics against physics, limits, robustness."""
+
+import jax
+from jax import numpy as jp
+import mujoco
+from mujoco import mjx
+import numpy as np
+import pytest
+
+from detumble_jax import control, initial
+from detumble_jax.env import METRIC_KEYS
+
+N_ENVS = 4
+
+
+@pytest.fixture(scope="module")
+def step(env):
+  return jax.jit(env.step)
+
+
+@pytest.fixture(scope="module")
+def vstep(env):
+  return jax.jit(jax.vmap(env.step))
+
+
+@pytest.fixture(scope="module")
+def vreset(env):
+  return jax.jit(jax.vmap(env.reset))
+
+
+def draw(env, v0, w0):
+  """The nominal target moving with v0, w0 (world, at its CoM)."""
+  return initial.nominal_draw(jp.asarray(v0, jp.float32), jp.asarray(w0, jp.float32),
+                              env._nominal_inertia, env.config)  # pylint: disable=protected-access
+
+
+def start(env, v0, w0, key=0):
+  """A reset state with a chosen target motion."""
+  k1, k2 = jax.random.split(jax.random.PRNGKey(key))
+  return env.reset_from_draw(k1, draw(env, v0, w0), 0, 1.0, k2)
+
+
+def cpu_data(env, state):
+  """C MuJoCo model/data holding the MJX state, with the episode's target inertia."""
+  m = env.mj_model.__copy__()
+  t = env.index.target_body
+  m.body_mass[t] = float(state.info["target_mass"])
+  m.body_inertia[t] = np.asarray(state.info["target_inertia"])
+  m.body_ipos[t] = m.body_ipos[t] + np.asarray(state.info["target_com"])
+  d = mujoco.MjData(m)
+  d.qpos[:] = np.asarray(state.pipeline_state.qpos)
+  d.qvel[:] = np.asarray(state.pipeline_state.qvel)
+  mujoco.mj_forward(m, d)
+  mujoco.mj_subtreeVel(m, d)
+  return m, d
+
+
+def linear_momentum(env, state):
+  """Total linear momentum of the coupled system (N s, world), in float64."""
+  m, d = cpu_data(env, state)
+  return d.subtree_linvel[0] * m.body_subtreemass[0]
+
+
+def test_sizes_and_dtypes(env, vreset, vstep):
+  assert env.observation_size == 66 and env.action_size == 20
+  s = vreset(jax.random.split(jax.random.PRNGKey(0), N_ENVS))
+  assert s.obs.shape == (N_ENVS, 66) and s.obs.dtype == jp.float32
+  s2 = vstep(s, jp.zeros((N_ENVS, 20)))
+  assert s2.obs.shape == (N_ENVS, 66) and s2.reward.shape == (N_ENVS,)
+  assert set(s2.metrics) == set(METRIC_KEYS) == set(s.metrics)
+  assert jax.tree.structure(s2) == jax.tree.structure(s)  # the state never changes shape
+
+
+def test_reset_is_pure_and_keyed(env):
+  a = env.reset(jax.random.PRNGKey(3))
+  b = env.reset(jax.random.PRNGKey(3))
+  c = env.reset(jax.random.PRNGKey(4))
+  np.testing.assert_array_equal(a.obs, b.obs)
+  assert not np.allclose(a.pipeline_state.qvel, c.pipeline_state.qvel)
+
+
+def test_initial_state_matches_draw(env):
+  s = start(env, [0.01, -0.005, 0.002], [0.05, 0.0, -0.03])
+  kin = env._kinematics(s.pipeline_state, s.info["target_com"])  # pylint: disable=protected-access
+  np.testing.assert_allclose(kin.v_deb, [0.01, -0.005, 0.002], atol=1e-7)
+  np.testing.assert_allclose(kin.w_deb, [0.05, 0.0, -0.03], atol=1e-7)
+  np.testing.assert_allclose(kin.v_base, 0.0, atol=1e-9)
+
+
+def test_random_actions_at_three_times_max_velocity_stay_finite(env, vstep):
+  cfg = env.config
+  keys = jax.random.split(jax.random.PRNGKey(7), N_ENVS)
+  signs = jp.asarray([[1, 1, 1], [-1, 1, -1], [1, -1, -1], [-1, -1, 1]], jp.float32)
+  states = [start(env, 3 * cfg.initial.v_max * s, 3 * cfg.initial.w_max * s, key=i)
+            for i, s in enumerate(signs)]
+  state = jax.tree.map(lambda *x: jp.stack(x), *states)
+  done = np.zeros(N_ENVS)
+  for t in range(cfg.timing.episode_steps):
+    a = jax.random.uniform(jax.random.fold_in(keys[0], t), (N_ENVS, 20), minval=-1, maxval=1)
+    state = vstep(state, a)
+    done = np.maximum(done, np.asarray(state.done))
+  assert np.all(np.isfinite(np.asarray(state.pipeline_state.qpos)))
+  assert np.all(np.isfinite(np.asarray(state.obs)))
+  assert not done.any(), "an episode terminated as unstable"
+
+
+def test_zero_wrench_conserves_linear_momentum(env, step):
+  s = start(env, [0.01, 0.01, -0.01], [0.05, -0.05, 0.05])
+  p0 = linear_momentum(env, s)
+  np.testing.assert_allclose(p0, float(s.info["target_mass"]) * np.array([0.01, 0.01, -0.01]),
+                             rtol=1e-5)
+  rng = np.random.default_rng(0)
+  for _ in range(25):  # 0.5 s with random arm motion, no wrench
+    a = np.concatenate([rng.uniform(-1, 1, 14), np.zeros(6)]).astype(np.float32)
+    s = step(s, a)
+  # float32 physics: the internal weld/servo forces cancel to float32 round-off
+  np.testing.assert_allclose(linear_momentum(env, s), p0, atol=2e-4 * np.abs(p0).max())
+
+
+def test_wrench_changes_momentum_by_the_filtered_clipped_impulse(env, step):
+  cfg = env.config
+  s = start(env, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+  command = np.array([3.0, -0.5, 0.25])  # the first axis is beyond the unit range: clipped
+  action = np.concatenate([np.zeros(14), command, np.zeros(3)]).astype(np.float32)
+  p = [linear_momentum(env, s)]
+  rot = [np.eye(3)]
+  unit = np.zeros(3)
+  expected_unit = []
+  dt = cfg.timing.physics_dt * cfg.timing.substeps
+  for _ in range(10):
+    s = step(s, action)
+    unit = cfg.action.kappa * np.clip(command, -1, 1) + (1 - cfg.action.kappa) * unit
+    expected_unit.append(unit.copy())
+    p.append(linear_momentum(env, s))
+    m, d = cpu_data(env, s)
+    rot.append(d.xmat[env.index.base_body].reshape(3, 3))
+  np.testing.assert_allclose(np.asarray(s.info["unit_wrench"][:3]), expected_unit[-1], rtol=1e-5)
+  for k in range(10):
+    force_body = cfg.platform.f_max * expected_unit[k]
+    # the force acts in the base frame, which turns by < 1e-4 rad within a step here
+    impulse = 0.5 * (rot[k] + rot[k + 1]) @ force_body * dt
+    np.testing.assert_allclose(p[k + 1] - p[k], impulse, atol=1e-4 * np.abs(impulse).max())
+
+
+def test_wrench_is_clipped_to_f_max_and_tau_max(env, step):
+  cfg = env.config
+  s = start(env, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+  action = np.concatenate([np.zeros(14), [5.0, -5.0, 2.0, -3.0, 9.0, 1.5]]).astype(np.float32)
+  for _ in range(60):  # the filter converges to the clipped command
+    s = step(s, action)
+  applied = np.asarray(s.pipeline_state.actuator_force[14:])
+  limits = np.array([cfg.platform.f_max] * 3 + [cfg.platform.tau_max] * 3)
+  np.testing.assert_allclose(np.abs(applied), limits, rtol=1e-4)
+  assert np.all(np.abs(applied) <= limits * (1 + 1e-6))
+
+
+def test_joint_torques_never_exceed_limits(env, step):
+  s = start(env, [0.01, -0.01, 0.01], [-0.05, 0.05, 0.05])
+  limits = np.array([39.0] * 4 + [9.0] * 3 + [39.0] * 4 + [9.0] * 3)
+  rng = np.random.default_rng(1)
+  peak = np.zeros(14)
+  for _ in range(60):
+    a = np.concatenate([np.sign(rng.uniform(-1, 1, 14)), rng.uniform(-1, 1, 6)]).astype(np.float32)
+    s = step(s, a)
+    peak = np.maximum(peak, np.abs(np.asarray(s.pipeline_state.actuator_force[:14])))
+  assert np.all(peak <= limits + 1e-4), peak
+  assert peak.max() > 1.0  # the bang-bang deltas really load the servos
+
+
+def test_joint_targets_are_q_plus_scaled_delta(env, step):
+  s = start(env, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+  a = np.linspace(-1.5, 1.5, 20).astype(np.float32)
+  q = np.asarray(s.pipeline_state.qpos[env.index.arm_qpos])
+  s2 = step(s, a)
+  expected = q + np.clip(a[:14], -1, 1) * env.config.action.dq_max
+  np.testing.assert_allclose(np.asarray(s2.pipeline_state.ctrl[:14]), expected, atol=1e-6)
+
+
+def test_non_finite_state_terminates_with_finite_observation(env, step):
+  s = start(env, [0.01, 0.0, 0.0], [0.0, 0.0, 0.0])
+  bad = s.pipeline_state.replace(qvel=s.pipeline_state.qvel.at[3].set(jp.nan))
+  s2 = step(s.replace(pipeline_state=bad), jp.zeros(20))
+  assert float(s2.done) == 1.0 and float(s2.metrics["unstable"]) == 1.0
+  assert np.all(np.isfinite(np.asarray(s2.obs))) and np.isfinite(float(s2.reward))
+  assert all(np.isfinite(float(v)) for v in s2.metrics.values())
+
+
+def test_implausibly_fast_state_terminates(env, step):
+  s = start(env, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+  fast = s.pipeline_state.replace(qvel=s.pipeline_state.qvel.at[0].set(5.0))  # base at 5 m/s
+  s2 = step(s.replace(pipeline_state=fast), jp.zeros(20))
+  assert float(s2.done) == 1.0
+
+
+def test_collisions_are_counted(env, step):
+  """Pushing the target into the base face makes the counted pair penetrate."""
+  s = start(env, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+  assert float(step(s, jp.zeros(20)).metrics["collisions"]) == 0.0
+  qpos = s.pipeline_state.qpos
+  tx = env.index.target_qpos[0]
+  base_face, target_half = 0.5, 0.2  # m: the base is a 1 m cube, the target a 0.4 m cube
+  inside = qpos.at[tx].set(base_face + target_half - 0.02)  # 2 cm into the base
+  s2 = step(s.replace(pipeline_state=s.pipeline_state.replace(qpos=inside)), jp.zeros(20))
+  assert float(s2.metrics["collisions"]) >= 1.0
+  assert float(s2.metrics["reward/collision"]) == pytest.approx(
+      env.config.reward.w_collision * float(s2.metrics["collisions"]))

@@ -1,0 +1,69 @@
+"""Each reward term against arithmetic worked by hand, in numpy and in jax.numpy."""
+
+import math
+
+from jax import numpy as jp
+import numpy as np
+import pytest
+
+from detumble_jax import default_config, rewards
+from detumble_jax.observe import Kinematics
+
+# A worked state (world frame, SI units) and its hand-computed terms (Table II weights,
+# sigma_v = 1e-4 (m/s)^2, sigma_w = 2.5e-3 (rad/s)^2).
+V_B, V_DEB = [0.003, 0.0, -0.004], [0.01, 0.0, 0.0]  # |v|^2 = 2.5e-5 and 1e-4
+W_B, W_DEB = [0.0, 0.05, 0.0], [0.03, 0.04, 0.0]  # |w|^2 = 2.5e-3 and 2.5e-3
+QDOT = [0.1] * 14
+TAU = [10.0] * 4 + [2.0] * 3 + [0.0] * 7
+ACTION, PREV = [0.5] * 20, [0.0] * 20
+UNIT_WRENCH = [0.2, 0.4, 0.0, 1.0, 0.0, 0.0]
+N_C = 2
+EXPECTED = {
+    # 5 (e^-0.25 + e^-1) + 5 (e^-1 + e^-1)
+    "wide": 5 * (math.exp(-0.25) + math.exp(-1)) + 10 * math.exp(-1),
+    # -0.5 (sqrt .003 + sqrt .004 + sqrt .01) - 0.5 (sqrt .05 + sqrt .03 + sqrt .04)
+    "fine": -0.5 * (0.0547722558 + 0.0632455532 + 0.1) - 0.5 * (0.2236067977 + 0.1732050808 + 0.2),
+    "qvel": -0.1 * 14 * 0.01,  # -0.014
+    "torque": -0.001 * (4 * 100 + 3 * 4),  # -0.412
+    "jitter": -1.0 * 20 * 0.25,  # -5
+    "arms": -0.1 * 14 * 0.25,  # -0.35
+    "thrust": -0.25 * (0.04 + 0.16),  # -0.05
+    "wheel": -0.25 * 1.0,  # -0.25
+    "collision": -100.0 * 2,
+}
+
+
+def terms_for(xp):
+  kin = Kinematics(*(xp.asarray(x, dtype=xp.float32) for x in (V_B, W_B, V_DEB, W_DEB, [0.0] * 14, QDOT)),
+                   xp.eye(3))
+  arr = lambda x: xp.asarray(x, dtype=xp.float32)
+  return rewards.reward_terms(kin, arr(TAU), arr(ACTION), arr(PREV), arr(UNIT_WRENCH),
+                              arr(N_C), default_config().reward)
+
+
+@pytest.mark.parametrize("xp", [np, jp], ids=["numpy", "jax"])
+def test_terms_match_hand_arithmetic(xp):
+  terms = terms_for(xp)
+  assert set(terms) == set(rewards.TERMS)
+  for name, want in EXPECTED.items():
+    assert float(terms[name]) == pytest.approx(want, rel=1e-5, abs=1e-7), name
+  assert float(rewards.total_reward(terms)) == pytest.approx(-197.0712193102, rel=1e-6)
+
+
+def test_wide_kernel_is_maximal_at_rest():
+  z = np.zeros(3)
+  assert rewards.detumble_wide(z, z, z, z, 5.0, 5.0, 1e-4, 2.5e-3) == pytest.approx(20.0)
+  assert rewards.detumble_fine(z, z, z, z, -0.5, -0.5) == 0.0
+
+
+def test_fine_term_dominates_the_slope_near_rest():
+  """At 1e-4 m/s the square-root kernel pulls harder than the exponential one.
+
+  d(fine)/dv = 0.5 * 0.5 / sqrt(1e-4) = 25 per m/s; d(wide)/dv = 5 * 2 * 1e-4 / 1e-4 = 10.
+  """
+  z, h = np.zeros(3), 1e-7
+  fine = lambda v: rewards.detumble_fine(z, z, np.array([v, 0, 0]), z, -0.5, -0.5)
+  wide = lambda v: rewards.detumble_wide(z, z, np.array([v, 0, 0]), z, 5.0, 5.0, 1e-4, 2.5e-3)
+  slope = lambda f: (f(1e-4 + h) - f(1e-4 - h)) / (2 * h)
+  assert slope(fine) == pytest.approx(-25.0, rel=1e-3)
+  assert slope(wide) == pytest.approx(-10.0 * math.exp(-1e-4), rel=1e-3)

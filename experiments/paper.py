@@ -7,8 +7,8 @@ then runs 5 epochs of 4 minibatches. In Brax's terms, with the paper's 4096 envs
   num_timesteps = 2000 x 98,304 = 196.6 M env steps; num_updates_per_batch = 5.
 What we run (faster on one H100, same minibatch size of 1024 x 24 samples):
   16384 envs, batch_size 1024 x 16 minibatches = one 24-step unroll per env per
-  iteration = 393,216 env steps; 300 iterations = 118 M env steps, 5 epochs each
-  (24,000 minibatch updates against the paper's 40,000). The paper's own mapping:
+  iteration = 393,216 env steps; 260 iterations = 102 M env steps, 5 epochs each
+  (20,800 minibatch updates against the paper's 40,000). The paper's own mapping:
   `--set ppo.num_envs=4096 --set ppo.batch_size=1024 --set ppo.num_minibatches=4
   --set ppo.num_timesteps=196608000`.
 
@@ -25,7 +25,7 @@ from detumble_jax.config import default_config
 NUM_ENVS = 16384
 UNROLL = 24
 MINIBATCHES = 16
-ITERATIONS = 300
+ITERATIONS = 260
 
 
 def config() -> config_dict.ConfigDict:
@@ -56,7 +56,7 @@ def config() -> config_dict.ConfigDict:
       normalize_observations=True,
       # Isaac Lab scales each step's reward by the policy dt (0.02 s).
       reward_scaling=0.02,
-      num_evals=21,  # evaluations (and checkpoints) over the run, the first at step 0
+      num_evals=11,  # evaluations (and checkpoints) over the run, the first at step 0
       num_eval_envs=256,
       deterministic_eval=True,
       seed=0,

@@ -7,6 +7,7 @@ Writes bench/<device>-<date>.json with the device, commit, date and every figure
 import argparse
 import datetime
 import json
+import os
 import pathlib
 import subprocess
 import sys
@@ -14,7 +15,9 @@ import time
 
 
 def commit() -> str:
-  """The git commit of the working tree (with -dirty when modified)."""
+  """The git commit of the working tree (with -dirty), or $DETUMBLE_COMMIT where git has none."""
+  if os.environ.get("DETUMBLE_COMMIT"):
+    return os.environ["DETUMBLE_COMMIT"]
   try:
     out = subprocess.run(["git", "describe", "--always", "--dirty", "--abbrev=12"],
                          capture_output=True, text=True, check=True)

@@ -13,7 +13,8 @@ def config() -> config_dict.ConfigDict:
   c.network.policy_hidden = (32, 32)
   c.network.value_hidden = (32, 32)
   c.ppo.update(dict(
-      num_timesteps=2 * 8 * 4 * 4, num_envs=8, unroll_length=4, batch_size=4,
+      num_timesteps=256,  # 2 epochs x 4 training steps x (4 x 2 unrolls of 4 steps)
+      num_envs=8, unroll_length=4, batch_size=4,
       num_minibatches=2, num_updates_per_batch=1,
       num_evals=3, num_eval_envs=4))
   return c

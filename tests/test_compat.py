@@ -1,0 +1,31 @@
+"""The jax/brax compatibility shim: device_put_replicated exists and replicates."""
+
+import types
+
+import jax
+from jax import numpy as jp
+import numpy as np
+
+from detumble_jax import compat
+
+
+def test_present_after_import():
+  import detumble_jax  # pylint: disable=import-outside-toplevel,unused-import
+  assert callable(jax.device_put_replicated)
+
+
+def test_restored_when_jax_lacks_it(monkeypatch):
+  """A jax without the public function (>= 0.10) gets it back."""
+  bare = types.SimpleNamespace(tree=jax.tree)
+  monkeypatch.setattr(compat, "jax", bare)
+  source = compat.ensure_device_put_replicated()
+  assert source in ("jax._src.api", "fallback")
+  out = bare.device_put_replicated({"a": jp.arange(3.0)}, jax.local_devices())
+  assert out["a"].shape == (len(jax.local_devices()), 3)
+
+
+def test_fallback_stacks_one_copy_per_device():
+  devices = jax.local_devices() * 2
+  out = compat.device_put_replicated_fallback({"w": np.ones((2, 2)), "b": 3.0}, devices)
+  assert out["w"].shape == (2, 2, 2) and out["b"].shape == (2,)
+  np.testing.assert_array_equal(out["w"][1], np.ones((2, 2)))

@@ -1,0 +1,106 @@
+"""Training: smoke run, checkpoints, resume, bad input, and a learning signal."""
+
+import json
+import shutil
+
+from brax.training.agents.ppo import networks as ppo_networks
+import jax
+from jax import numpy as jp
+import numpy as np
+import pytest
+
+from detumble_jax import checkpoints, experiment, train
+
+
+def rows(run_dir):
+  return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def inference_fn(run_dir):
+  """Brax's deterministic policy rebuilt from a run's config and newest checkpoint."""
+  cfg = experiment.from_dict(checkpoints.read_config(run_dir))
+  _, tree, _ = checkpoints.latest(run_dir)
+  from brax.training.acme import running_statistics  # pylint: disable=import-outside-toplevel
+  net = train.network_factory(cfg.network)(66, 20, preprocess_observations_fn=running_statistics.normalize)
+  params = checkpoints.tree_to_params(tree)
+  return ppo_networks.make_inference_fn(net)(params[:2], deterministic=True)
+
+
+def test_smoke_run_writes_everything(smoke_run):
+  for name in ("config.json", "metrics.jsonl", "training_curve.png"):
+    assert (smoke_run / name).is_file(), name
+  cfg = checkpoints.read_config(smoke_run)
+  assert cfg["name"] == "smoke" and cfg["env"]["curriculum"]["fixed_level"] == -1.0
+  step, tree, meta = checkpoints.latest(smoke_run)
+  assert step == meta["env_steps"] == cfg["ppo"]["num_timesteps"]
+  assert meta["curriculum_level"] == 1.0
+  evals = [r for r in rows(smoke_run) if r["source"] == "eval"]
+  total, n = cfg["ppo"]["num_timesteps"], cfg["ppo"]["num_evals"]
+  assert [r["env_steps"] for r in evals] == [k * total // (n - 1) for k in range(n)]
+  assert len(list((smoke_run / "checkpoints").iterdir())) == n - 1  # one per evaluation
+  for key in ("eval/episode_reward", "eval/episode_reward/wide", "eval/episode_final/v_deb",
+              "curriculum_level"):
+    assert key in evals[-1], key
+
+
+def test_checkpoint_loads_into_a_policy_that_acts(smoke_run):
+  policy = inference_fn(smoke_run)
+  obs = jax.random.normal(jax.random.PRNGKey(0), (5, 66))
+  action, _ = policy(obs, jax.random.PRNGKey(1))
+  assert action.shape == (5, 20)
+  assert np.all(np.isfinite(action)) and np.all(np.abs(action) <= 1.0)
+
+
+def test_resume_after_first_checkpoint_matches_straight_run(smoke_run, tmp_path):
+  killed = tmp_path / "killed"
+  shutil.copytree(smoke_run, killed)
+  steps = sorted(int(p.name) for p in (killed / "checkpoints").iterdir() if p.name.isdigit())
+  for s in steps[1:]:  # as if killed right after the first checkpoint
+    shutil.rmtree(killed / "checkpoints" / str(s))
+  # a half-written checkpoint beyond it must never be picked
+  (killed / "checkpoints" / "999999.orbax-checkpoint-tmp-0").mkdir()
+  assert checkpoints.latest(killed)[0] == steps[0]
+  assert train.main(["--resume", str(killed), "--quiet"]) == 0
+  _, _, straight = checkpoints.latest(smoke_run)
+  _, _, resumed = checkpoints.latest(killed)
+  assert resumed["env_steps"] == straight["env_steps"]
+  assert resumed["curriculum_level"] == straight["curriculum_level"]
+
+
+def test_resume_of_a_finished_run_does_nothing(smoke_run, capsys):
+  assert train.main(["--resume", str(smoke_run), "--quiet"]) == 0
+  assert "already complete" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--exp", "nope"], "unknown experiment 'nope'"),
+    (["--exp", "smoke", "--set", "ppo.no_such_key=1"], "unknown config key"),
+    (["--exp", "smoke", "--set", "env.action.kappa=2.0"], "action.kappa"),
+    (["--exp", "smoke", "--set", "ppo.learning_rate=fast"], "bad value for ppo.learning_rate"),
+    (["--exp", "smoke", "--out", "/proc/forbidden/run"], "error"),
+])
+def test_bad_input_is_one_line_and_exit_2(argv, message, capsys):
+  assert train.main(argv + ["--quiet"]) == 2
+  err = capsys.readouterr().err.strip()
+  assert message in err and len(err.splitlines()) == 1, err
+
+
+def test_corrupt_checkpoint_is_a_clear_error(smoke_run, tmp_path, capsys):
+  broken = tmp_path / "broken"
+  shutil.copytree(smoke_run, broken)
+  newest = max(int(p.name) for p in (broken / "checkpoints").iterdir() if p.name.isdigit())
+  for f in (broken / "checkpoints" / str(newest) / "params").rglob("*"):
+    if f.is_file() and "manifest" in f.name:
+      f.write_bytes(b"garbage")
+  assert train.main(["--resume", str(broken), "--quiet"]) == 2
+  assert "unreadable" in capsys.readouterr().err
+
+
+def test_existing_results_are_never_overwritten(smoke_run, capsys):
+  assert train.main(["--exp", "smoke", "--out", str(smoke_run), "--quiet"]) == 2
+  assert "not empty" in capsys.readouterr().err
+
+
+def test_missing_run_directory_is_a_clear_error(tmp_path, capsys):
+  assert train.main(["--resume", str(tmp_path / "nothing"), "--quiet"]) == 2
+  assert "no config.json" in capsys.readouterr().err

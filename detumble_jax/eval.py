@@ -21,6 +21,7 @@ import shutil
 import sys
 import tempfile
 import time
+import warnings
 
 import numpy as np
 
@@ -260,58 +261,69 @@ def figures(ep, out):
   return ["fig2_velocities.png", "fig3_wrench.png"]
 
 
-def _video_writer(path, fps):
-  """An imageio MP4 writer, or VideoError naming what is missing."""
+def _imageio():
+  """imageio.v2 with an FFMPEG backend, or VideoError naming what is missing."""
   try:
     import imageio.v2 as imageio  # pylint: disable=import-outside-toplevel
+    import imageio_ffmpeg  # pylint: disable=import-outside-toplevel,unused-import
   except ImportError as e:
-    raise VideoError("writing MP4 needs the Python packages imageio and imageio-ffmpeg") from e
-  try:
-    return imageio.get_writer(str(path), format="FFMPEG", fps=fps, codec="libx264",
-                              macro_block_size=1)
-  except Exception as e:  # pylint: disable=broad-except
-    raise VideoError(f"imageio has no MP4 encoder ({type(e).__name__}: {e}); "
-                     "install imageio-ffmpeg") from e
+    raise VideoError("writing MP4 needs the Python packages imageio and imageio-ffmpeg "
+                     f"({e.name} is missing)") from e
+  return imageio
 
 
 def _renderer(model):
   """mujoco.Renderer, or VideoError with the GL hint."""
   import mujoco  # pylint: disable=import-outside-toplevel
   try:
-    return mujoco.Renderer(model, *VIDEO_SIZE)
+    with warnings.catch_warnings():  # GLFW warns on its way to the failure reported below
+      warnings.simplefilter("ignore")
+      return mujoco.Renderer(model, *VIDEO_SIZE)
   except Exception as e:  # pylint: disable=broad-except
     gl = os.environ.get("MUJOCO_GL", "unset")
-    raise VideoError(f"no OpenGL context for mujoco.Renderer (MUJOCO_GL={gl}; "
-                     f"{type(e).__name__}: {e}); use MUJOCO_GL=egl, or MUJOCO_GL=osmesa "
-                     "with the system package libosmesa6") from e
+    raise VideoError(f"no OpenGL context for mujoco.Renderer (MUJOCO_GL={gl}: "
+                     f"{type(e).__name__}); set MUJOCO_GL=egl, or MUJOCO_GL=osmesa with "
+                     "the system package libosmesa6") from e
 
 
-def render_video(rp, ep, path):
-  """The recorded qpos of an episode as an MP4 at the policy rate, camera on the system CoM."""
+def _frames(rp, qpos_rows, renderer):
+  """RGB frames of recorded qpos rows, the camera following the system CoM."""
   import mujoco  # pylint: disable=import-outside-toplevel
-  renderer = _renderer(rp.model)
-  fps = round(1.0 / rp.policy_dt)
-  tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-  writer = _video_writer(tmp, fps)
   d = mujoco.MjData(rp.model)
   cam = mujoco.MjvCamera()
   cam.distance, cam.azimuth, cam.elevation = 4.0, 135.0, -25.0
+  for qpos in qpos_rows:
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(rp.model, d)
+    mujoco.mj_comPos(rp.model, d)
+    cam.lookat[:] = d.subtree_com[0]
+    renderer.update_scene(d, camera=cam)
+    yield renderer.render()
+
+
+def render_video(rp, ep, path):
+  """An episode's recorded qpos as an MP4 at the policy rate (MuJoCo offscreen, imageio)."""
+  imageio = _imageio()
+  renderer = _renderer(rp.model)
+  tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+  rows = ep["qpos"][np.all(np.isfinite(ep["qpos"]), axis=1)]
   try:
-    for qpos in ep["qpos"][np.all(np.isfinite(ep["qpos"]), axis=1)]:
-      d.qpos[:] = qpos
-      mujoco.mj_kinematics(rp.model, d)
-      mujoco.mj_comPos(rp.model, d)
-      cam.lookat[:] = d.subtree_com[0]
-      renderer.update_scene(d, camera=cam)
-      writer.append_data(renderer.render())
+    with imageio.get_writer(str(tmp), format="FFMPEG", fps=round(1.0 / rp.policy_dt),
+                            codec="libx264", macro_block_size=1) as writer:
+      for frame in _frames(rp, rows, renderer):
+        writer.append_data(frame)
+  except (OSError, RuntimeError, ValueError) as e:
+    tmp.unlink(missing_ok=True)
+    raise VideoError(f"MP4 encoding failed: {type(e).__name__}: {e}") from e
   finally:
-    writer.close()
     renderer.close()
   os.replace(tmp, path)
 
 
 def _pm(s, fmt=".2e"):
-  """'mean +/- std' of a mean_std dict."""
+  """'mean +/- std' of a mean_std dict ('-' without values)."""
+  if not s["n"]:
+    return "-"
   return f"{s['mean']:{fmt}} +/- {s['std']:{fmt}}"
 
 
@@ -453,5 +465,14 @@ def main(argv=None) -> int:
   return 0
 
 
+def _drop_closed_loop_noise(unraisable, default=sys.unraisablehook):
+  """Drops the 'Event loop is closed' errors Orbax's threads raise after a failed restore."""
+  exc = unraisable.exc_value
+  if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
+    return
+  default(unraisable)
+
+
 if __name__ == "__main__":
+  sys.unraisablehook = _drop_closed_loop_noise  # so a corrupt checkpoint is one error line
   sys.exit(main())

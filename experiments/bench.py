@@ -80,7 +80,7 @@ def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
             progress_fn=lambda step, m: stamps.append((time.time() - t0, step, dict(m))),
             **{k: v for k, v in p.items() if k not in ("num_timesteps", "num_evals")})
   sps = [float(m["training/sps"]) for _, _, m in stamps if "training/sps" in m]
-  steady = sps[1:] or sps
+  steady = sps[len(sps) // 2:]  # the first epochs still compile (and recompile once)
   return {"num_envs": num_envs, "iterations": iterations, "env_steps_per_iteration": per_iter,
           "first_epoch_wall_s": stamps[0][0] if stamps else None,
           "env_steps_per_s": sum(steady) / len(steady) if steady else None,

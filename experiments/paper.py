@@ -7,17 +7,15 @@ then runs 5 epochs of 4 minibatches. In Brax's terms, with the paper's 4096 envs
   num_timesteps = 2000 x 98,304 = 196.6 M env steps; num_updates_per_batch = 5.
 What we run (faster on one H100, same minibatch size of 1024 x 24 samples):
   16384 envs, batch_size 1024 x 16 minibatches = one 24-step unroll per env per
-  iteration = 393,216 env steps; 230 iterations = 90 M env steps, 5 epochs each
-  (18,400 minibatch updates against the paper's 40,000). The paper's own mapping:
+  iteration = 393,216 env steps; 260 iterations = 102 M env steps, 5 epochs each
+  (20,800 minibatch updates against the paper's 40,000). The paper's own mapping:
   `--set ppo.num_envs=4096 --set ppo.batch_size=1024 --set ppo.num_minibatches=4
   --set ppo.num_timesteps=196608000`.
 
 Tuned where the paper is silent (first H100 run, 2026-12-14: lr 3e-4 fixed gave
 KL 0.044 per update and a drifting deterministic policy): rsl_rl's adaptive-KL
 learning rate (1e-3 start, desired KL 0.01), init_noise_std 0.5 (at 1.0 the arms'
-random joint deltas shake the grasped target at ~0.3 m/s), entropy 1e-3. Second run
-(260 iterations): the adaptive rate sank to its floor of 1e-5 within 20 M steps and the
-policy was still improving at the end; the floor is now 1e-4.
+random joint deltas shake the grasped target at ~0.3 m/s), entropy 1e-3.
 """
 
 from ml_collections import config_dict
@@ -27,7 +25,7 @@ from detumble_jax.config import default_config
 NUM_ENVS = 16384
 UNROLL = 24
 MINIBATCHES = 16
-ITERATIONS = 230
+ITERATIONS = 260
 
 
 def config() -> config_dict.ConfigDict:
@@ -50,7 +48,6 @@ def config() -> config_dict.ConfigDict:
       learning_rate=1e-3,
       learning_rate_schedule="ADAPTIVE_KL",
       desired_kl=0.01,
-      learning_rate_schedule_min_lr=1e-4,
       entropy_cost=1e-3,
       discounting=0.99,
       gae_lambda=0.95,
@@ -59,7 +56,7 @@ def config() -> config_dict.ConfigDict:
       normalize_observations=True,
       # Isaac Lab scales each step's reward by the policy dt (0.02 s).
       reward_scaling=0.02,
-      num_evals=6,  # evaluations (and checkpoints) over the run, the first at step 0
+      num_evals=11,  # evaluations (and checkpoints) over the run, the first at step 0
       num_eval_envs=256,
       deterministic_eval=True,
       seed=0,

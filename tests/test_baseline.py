@@ -1,0 +1,134 @@
+"""The classical baseline: it detumbles in the MJX env, its two forms agree, it stays in range."""
+
+import jax
+from jax import numpy as jp
+import mujoco
+import numpy as np
+import pytest
+
+from detumble_jax import baseline
+from detumble_jax.env import RESIDUALS
+
+N_EPISODES = 4  # per policy; the baseline and the zero policy share one batch of 8
+KEY = 2024  # not the evaluation's seeds (numpy default_rng([0, i])) nor the tuning's (1000)
+PROBE_STEP = 50  # policy step (1 s) at which the momentum estimate is checked
+# Final residual means at t = 15 s over 16 held-out episodes (see baseline.py): baseline
+# v_deb 8.6e-6 m/s (a float32 floor of MJX; at most 1.1e-5), the other three below 6e-7;
+# zero policy 5.3e-4 (v_base) to 3.4e-3. The bounds leave a factor 9 over the baseline's
+# worst episode and ask for 20 times less than the zero policy, where 5 was the goal (the
+# measured ratios are 400 to 1e5).
+ABS_BOUND = 1e-4  # m/s and rad/s, a tenth of the paper's PPO residuals (1.1e-3 to 1.7e-3)
+RATIO = 20.0
+
+
+@pytest.fixture(scope="module")
+def params(env):
+  return baseline.baseline_params(env.config, env.mj_model)
+
+
+@pytest.fixture(scope="module")
+def rollout(env):
+  """15 s episodes: the baseline on the first half of the batch, zero actions on the second."""
+  vstep = jax.jit(jax.vmap(env.step))
+  policy = baseline.make_baseline_jax(env.config, env.mj_model)
+  use = jp.repeat(jp.asarray([1.0, 0.0]), N_EPISODES)[:, None]
+  act = jax.jit(lambda obs: jp.where(use > 0, jax.vmap(policy)(obs), 0.0))
+  keys = jax.random.split(jax.random.PRNGKey(KEY), N_EPISODES)
+  state = jax.jit(jax.vmap(env.reset))(jp.concatenate([keys, keys]))  # paired initial states
+  peak, done, probe = 0.0, np.zeros(2 * N_EPISODES), None
+  for t in range(env.config.timing.episode_steps):
+    a = act(state.obs)
+    peak = max(peak, float(jp.max(jp.abs(a))))
+    state = vstep(state, a)
+    done = np.maximum(done, np.asarray(state.done))
+    if t + 1 == PROBE_STEP:
+      probe = state
+  final = np.stack([np.asarray(state.metrics[f"final/{r}"]) for r in RESIDUALS], axis=1)
+  return dict(final=final, peak=peak, done=done, probe=probe)
+
+
+def true_momentum(env, state, i):
+  """Episode i's momenta (linear; angular about the system CoM), base frame, nominal target."""
+  m = env.mj_model  # the baseline's model: the scene's target, not the episode's draw
+  d = mujoco.MjData(m)
+  d.qpos[:] = np.asarray(state.pipeline_state.qpos[i])
+  d.qvel[:] = np.asarray(state.pipeline_state.qvel[i])
+  mujoco.mj_forward(m, d)
+  mujoco.mj_subtreeVel(m, d)
+  rt = d.xmat[env.index.base_body].reshape(3, 3).T
+  return rt @ (d.subtree_linvel[0] * m.body_subtreemass[0]), rt @ d.subtree_angmom[0]
+
+
+def random_observations(params, n, scale, seed=0):
+  """n float32 observations around the capture posture; `scale` multiplies the deviations.
+
+  At scale 1 they are post-capture sized (mostly unsaturated commands), at 1e3 all saturate.
+  """
+  rng = np.random.default_rng(seed)
+  spread = np.concatenate([[0.01] * 3, [0.05] * 3, [0.002] * 3, [0.005] * 3, [0.1] * 6,
+                           [0.005] * 14, [0.01] * 14, [0.5] * 20])
+  obs = rng.normal(size=(n, 66)) * spread * scale
+  obs[:, 18:32] += params.q_capture
+  obs[:, 46:] = np.clip(obs[:, 46:], -1, 1)
+  return obs.astype(np.float32)
+
+
+def test_rigid_block_of_the_momentum_map_is_the_composite_body(params):
+  a = params.momentum_map[:, :6]
+  m, r = params.total_mass, params.r_c
+  np.testing.assert_allclose(a[:3, :3], m * np.eye(3), rtol=1e-9)
+  np.testing.assert_allclose(a[:3, 3:], -m * baseline.skew(r), atol=1e-9)
+  np.testing.assert_allclose(a[3:, :3], 0.0, atol=1e-9)
+  np.testing.assert_allclose(a[3:, 3:], params.inertia_c, atol=1e-9)
+  assert m == pytest.approx(348.1758)  # base 300 kg, arms 2 x 9.09 kg, target 30 kg
+
+
+def test_momentum_estimate_matches_mujoco(env, params, rollout):
+  """After 1 s of free motion the observed rates give the system's momenta.
+
+  Both sides use the nominal target: this checks the map (rigid grasp, capture posture),
+  not the model error of the episode's target draw (mass +-20%, CoM +-2 cm).
+  """
+  probe = rollout["probe"]
+  for i in range(N_EPISODES, 2 * N_EPISODES):  # the zero-action half: still moving
+    p_true, l_true = true_momentum(env, probe, i)
+    p_est, l_est = baseline.momentum_estimate(np.asarray(probe.obs[i], np.float64), params)
+    np.testing.assert_allclose(p_est, p_true, atol=0.01 * np.abs(p_true).max())
+    np.testing.assert_allclose(l_est, l_true, atol=0.01 * np.abs(l_true).max())
+
+
+def test_baseline_drives_the_system_to_rest(rollout):
+  final, done = rollout["final"], rollout["done"]
+  assert not done.any(), "an episode terminated as unstable"
+  ours, zero = final[:N_EPISODES].mean(0), final[N_EPISODES:].mean(0)
+  for name, a, b in zip(RESIDUALS, ours, zero):
+    assert a < ABS_BOUND, f"{name}: baseline residual {a:.3g}"
+    assert a * RATIO < b, f"{name}: baseline {a:.3g} vs zero policy {b:.3g}"
+
+
+def test_actions_stay_in_range(env, params, rollout):
+  assert rollout["peak"] <= 1.0
+  policy = jax.jit(jax.vmap(baseline.make_baseline_jax(env.config, env.mj_model)))
+  for scale in (1.0, 1e3):  # typical and saturating rates
+    obs = random_observations(params, 256, scale, seed=1)
+    ours = np.stack([baseline.baseline_action(o.astype(np.float64), params) for o in obs])
+    assert np.all(np.abs(ours) <= 1.0) and np.all(np.abs(np.asarray(policy(obs))) <= 1.0)
+    if scale > 1:
+      assert np.abs(ours).max(axis=0).min() == pytest.approx(1.0)  # every channel saturates
+
+
+def test_numpy_and_jax_forms_agree(env, params):
+  numpy_policy = baseline.make_baseline(env.config, env.mj_model)
+  jax_policy = jax.jit(jax.vmap(baseline.make_baseline_jax(env.config, env.mj_model)))
+  for scale in (1.0, 30.0):
+    obs = random_observations(params, 256, scale)
+    ours = np.stack([numpy_policy(o) for o in obs])
+    assert np.abs(ours).max() > 0.05  # not trivially zero
+    np.testing.assert_allclose(np.asarray(jax_policy(obs)), ours, atol=1e-5, rtol=0)
+
+
+def test_saturation_keeps_direction():
+  x = np.array([3.0, -12.0, 6.0])
+  y = baseline.saturate(x, 10.0)
+  np.testing.assert_allclose(y, x * 10.0 / 12.0)
+  np.testing.assert_allclose(baseline.saturate(x, 20.0), x)

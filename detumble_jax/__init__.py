@@ -1,10 +1,18 @@
-"""detumble_jax: GPU-accelerated RL for post-capture detumbling of space debris (MJX + Brax)."""
+"""detumble_jax: GPU-accelerated RL for post-capture detumbling of space debris (MJX + Brax).
 
-from detumble_jax import compat as _compat
-from detumble_jax.config import default_config
-from detumble_jax.env import DetumbleEnv
-from detumble_jax.wrappers import wrap_for_training
+The package's names load lazily, so the CPU replayer's worker processes (which import
+detumble_jax.replay, never the env) do not pay for importing JAX and MJX.
+"""
 
-_compat.ensure_device_put_replicated()
+import importlib
 
-__all__ = ["DetumbleEnv", "default_config", "wrap_for_training"]
+_EXPORTS = {"DetumbleEnv": "detumble_jax.env", "default_config": "detumble_jax.config",
+            "wrap_for_training": "detumble_jax.wrappers", "load_policy": "detumble_jax.policy"}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name):
+  if name in _EXPORTS:
+    return getattr(importlib.import_module(_EXPORTS[name]), name)
+  raise AttributeError(f"module 'detumble_jax' has no attribute {name!r}")

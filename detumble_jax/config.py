@@ -34,6 +34,9 @@ def default_config() -> config_dict.ConfigDict:
       target_mass=30.0,  # kg, centre of the randomized range
       f_max=10.0,  # N per axis, thrusters
       tau_max=5.0,  # N m per axis, reaction wheels
+      # delivered / commanded wrench per axis (fx fy fz tx ty tz): 1 is a healthy actuator;
+      # the robustness suite weakens one thruster axis. The policy is not told.
+      wrench_efficiency=(1.0, 1.0, 1.0, 1.0, 1.0, 1.0),
   ))
 
   c.action = config_dict.ConfigDict(dict(
@@ -93,6 +96,8 @@ def validate(c: config_dict.ConfigDict) -> None:
       ("timing.episode_steps", c.timing.episode_steps >= 1),
       ("platform.f_max", c.platform.f_max > 0),
       ("platform.tau_max", c.platform.tau_max > 0),
+      ("platform.wrench_efficiency", len(c.platform.wrench_efficiency) == 6
+       and all(0.0 <= e <= 1.0 for e in c.platform.wrench_efficiency)),
       ("action.dq_max", c.action.dq_max > 0),
       ("action.kappa", 0.0 < c.action.kappa <= 1.0),
       ("initial.v_max", c.initial.v_max >= 0),

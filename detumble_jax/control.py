@@ -40,8 +40,9 @@ def actuator_controls(q, action, previous_unit_wrench, cfg):
   xp = xp_of(q, action, previous_unit_wrench)
   dq_unit, command = split_action(action)
   unit_wrench = filter_wrench(command, previous_unit_wrench, cfg.action.kappa)
+  delivered = base_wrench(unit_wrench, cfg.platform.f_max, cfg.platform.tau_max)
   ctrl = xp.concatenate([
       joint_targets(q, dq_unit, cfg.action.dq_max),
-      base_wrench(unit_wrench, cfg.platform.f_max, cfg.platform.tau_max),
+      delivered * xp.asarray(cfg.platform.wrench_efficiency),
   ])
   return ctrl, unit_wrench

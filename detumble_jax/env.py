@@ -10,9 +10,12 @@ from mujoco import mjx
 from ml_collections import config_dict
 import numpy as np
 
+from detumble_jax import compat
 from detumble_jax import config as config_lib
 from detumble_jax import control, initial, model as model_lib, observe, rewards
 from detumble_jax.arrays import free_joint_qvel
+
+compat.ensure_device_put_replicated()  # for Brax's ppo.train on jax >= 0.10
 
 RESIDUALS = ("v_deb", "v_base", "w_deb", "w_base")
 METRIC_KEYS = (tuple(f"reward/{t}" for t in rewards.TERMS) + RESIDUALS
@@ -25,16 +28,6 @@ def frozen(cfg) -> config_dict.FrozenConfigDict:
   cfg = config_lib.default_config() if cfg is None else copy.deepcopy(cfg)
   config_lib.validate(cfg)
   return config_dict.FrozenConfigDict(cfg)
-
-
-def unstable(qpos, qvel, kin, idx, term):
-  """True where the physics state is non-finite or implausibly fast."""
-  finite = jp.all(jp.isfinite(qpos)) & jp.all(jp.isfinite(qvel))
-  speeds = jp.stack([jp.linalg.norm(kin.v_base), jp.linalg.norm(kin.v_deb)])
-  rates = jp.stack([jp.linalg.norm(kin.w_base), jp.linalg.norm(kin.w_deb)])
-  too_fast = ((jp.max(speeds) > term.max_body_speed) | (jp.max(rates) > term.max_body_rate)
-              | (jp.max(jp.abs(qvel[idx.arm_qvel])) > term.max_joint_speed))
-  return ~finite | too_fast
 
 
 class DetumbleEnv(Env):
@@ -131,7 +124,7 @@ class DetumbleEnv(Env):
     n_collisions = self.count_collisions(data)
     terms = rewards.reward_terms(kin, data.actuator_force[idx.servo_actuators], a,
                                  info["prev_action"], unit_wrench, n_collisions, cfg.reward)
-    bad = unstable(data.qpos, data.qvel, kin, idx, cfg.termination)
+    bad = observe.implausible(data.qpos, data.qvel, kin, idx, cfg.termination)
     rng, k_noise = jax.random.split(info["rng"])
     noise = jax.random.normal(k_noise, (6,))
     obs = observe.sanitize(observe.observation(kin, info["base_twist"], noise, a, cfg))

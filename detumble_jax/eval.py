@@ -57,7 +57,11 @@ def parse_args(argv):
   p = _Parser(prog="python -m detumble_jax.eval", description=__doc__.split("\n")[0])
   p.add_argument("--checkpoint", default=None,
                  help=f"run directory (config.json + checkpoints/); default {DEFAULT_CHECKPOINT}")
-  p.add_argument("--episodes", type=int, default=1000, help="number of random episodes")
+  p.add_argument("--episodes", type=int, default=None,
+                 help="random episodes (default 1000; per condition and policy with --suite "
+                      "robustness, default 100)")
+  p.add_argument("--suite", default="protocol", choices=("protocol", "robustness"),
+                 help="the paper's protocol, or every policy under the robustness conditions")
   p.add_argument("--policy", default="ppo", choices=policy_lib.KINDS)
   p.add_argument("--seed", type=int, default=0, help="seed of the episode draws (>= 0)")
   p.add_argument("--out", default=None, help="new results directory (default runs/eval-<policy>-<time>)")
@@ -67,6 +71,8 @@ def parse_args(argv):
   p.add_argument("--steps", type=int, default=None,
                  help="policy steps per episode (default: the config's timing.episode_steps)")
   args = p.parse_args(argv)
+  if args.episodes is None:
+    args.episodes = 100 if args.suite == "robustness" else 1000
   for name, low in (("episodes", 1), ("workers", 1), ("seed", 0), ("steps", 1)):
     value = getattr(args, name)
     if value is not None and value < low:
@@ -116,13 +122,20 @@ def prepare_out(out, kind):
 
 
 # --- episodes -----------------------------------------------------------------------------
-def episode_inputs(rp, seed, i, steps, nominal):
-  """Episode i's TargetDraw (level 1) and (steps+1, 6) noise, from default_rng([seed, i])."""
+def episode_inputs(rp, seed, i, steps, nominal, condition=None):
+  """Episode i's TargetDraw (level 1) and (steps+1, 6) noise, from default_rng([seed, i]).
+
+  A robustness condition may then change the target (mass, CoM) from the same stream.
+  """
   rng = np.random.default_rng([seed, i])
   draw = rp.draw(rng.random(initial.N_UNIFORMS), level=1.0)
   if nominal:
     draw = rp.nominal(draw.v0, draw.w0)
-  return draw, rng.standard_normal((steps + 1, 6))
+  noise = rng.standard_normal((steps + 1, 6))
+  if condition is not None:
+    from detumble_jax import robustness  # pylint: disable=import-outside-toplevel
+    draw = robustness.adjust_draw(condition, draw, rng, rp.nominal_inertia)
+  return draw, noise
 
 
 def qualitative_inputs(rp, seed, steps):
@@ -136,13 +149,14 @@ def qualitative_inputs(rp, seed, steps):
 _WORKER = {}
 
 
-def init_worker(cfg_dict, kind, mlp, steps, seed, nominal):
+def init_worker(cfg_dict, kind, mlp, steps, seed, nominal, condition=None):
   """Per process: the MjModel and the policy, once; a failure is kept for the first task."""
   try:
     from ml_collections import config_dict  # pylint: disable=import-outside-toplevel
     rp = replay.Replayer(cfg_dict)
     pol = policy_lib.make_policy(kind, config_dict.FrozenConfigDict(cfg_dict), rp.model, mlp)
-    _WORKER.update(rp=rp, policy=pol, steps=steps, seed=seed, nominal=nominal, error=None)
+    _WORKER.update(rp=rp, policy=pol, steps=steps, seed=seed, nominal=nominal,
+                   condition=condition, error=None)
   except Exception as e:  # pylint: disable=broad-except
     # raising here would make the pool respawn the worker forever
     _WORKER["error"] = e
@@ -153,7 +167,7 @@ def run_one(i):
   if _WORKER.get("error") is not None:
     raise _WORKER["error"]
   w = _WORKER
-  draw, noise = episode_inputs(w["rp"], w["seed"], i, w["steps"], w["nominal"])
+  draw, noise = episode_inputs(w["rp"], w["seed"], i, w["steps"], w["nominal"], w["condition"])
   ep = replay.run_episode(w["rp"], draw, w["policy"], noise, w["steps"])
   summary = metrics.episode_summary(ep, w["rp"].policy_dt)
   summary.update(v0=ep["v0"], w0=ep["w0"], target_mass=ep["target_mass"],
@@ -391,7 +405,10 @@ def prepare(args):
   from ml_collections import config_dict  # pylint: disable=import-outside-toplevel
   cfg, ckpt, source = load_env_config(args)
   mlp = policy_lib.load_policy(ckpt) if args.policy == "ppo" else None
-  rp = replay.Replayer(cfg)
+  try:
+    rp = replay.Replayer(cfg)
+  except (KeyError, AttributeError, TypeError) as e:
+    raise EvalError(f"{source} is not a usable env config: {type(e).__name__}: {e}") from e
   frozen = config_dict.FrozenConfigDict(cfg)
   pol = policy_lib.make_policy(args.policy, frozen, rp.model, mlp)
   steps = args.steps or cfg.timing.episode_steps
@@ -448,6 +465,9 @@ def main(argv=None) -> int:
   """Entry point: one 'error: ...' line and exit code 2 on bad input."""
   try:
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    if args.suite == "robustness":
+      from detumble_jax import robustness  # pylint: disable=import-outside-toplevel
+      return robustness.main(args)
     s = prepare(args)
   except (ValueError, OSError) as e:  # the project's input errors are ValueErrors
     print(f"error: {e}", file=sys.stderr)

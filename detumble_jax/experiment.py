@@ -90,5 +90,21 @@ def to_json(cfg: config_dict.ConfigDict) -> str:
 
 
 def from_dict(d: dict) -> config_dict.ConfigDict:
-  """A config rebuilt from its JSON form (lists stand where tuples were)."""
-  return config_dict.ConfigDict(d)
+  """A config rebuilt from its JSON form; env keys added since it was saved get defaults."""
+  cfg = config_dict.ConfigDict(d)
+  if isinstance(d.get("env"), dict):
+    env = config_lib.default_config()
+    _merge(env, d["env"])
+    cfg.env = env
+  return cfg
+
+
+def _merge(node: config_dict.ConfigDict, saved: dict) -> None:
+  """Writes saved values over a default config (JSON lists back into tuples)."""
+  for key, value in saved.items():
+    if key in node and isinstance(node[key], config_dict.ConfigDict) and isinstance(value, dict):
+      _merge(node[key], value)
+    elif key in node and isinstance(node[key], tuple) and isinstance(value, list):
+      node[key] = tuple(value)
+    else:
+      node[key] = value

@@ -39,13 +39,34 @@ def scene_path(name: str) -> pathlib.Path:
 
 
 def load_model(cfg) -> mujoco.MjModel:
-  """The MjModel of cfg.scene, checked against the config."""
+  """The MjModel of cfg.scene, the target compiled as a general body, checked against cfg.
+
+  MuJoCo compiles a free body whose CoM is its frame origin as 'simple': a constant diagonal
+  mass matrix, a sparsity without rotation-translation coupling, and xipos = xpos. The
+  per-episode target mass, inertia and CoM offset written into the model would then be
+  silently wrong (momentum drifts by ~1% in 0.2 s with a 5 mm offset), in C MuJoCo and in
+  MJX alike, so the target is compiled with simple = 0 and its frames marked general.
+  """
   path = scene_path(cfg.scene)
   if not path.is_file():
     raise SceneError(f"scene file not found: {path}")
-  model = mujoco.MjModel.from_xml_path(str(path))
+  try:
+    spec = mujoco.MjSpec.from_file(str(path))
+    spec.body("target").simple = 0
+    model = spec.compile()
+  except ValueError as e:
+    raise SceneError(f"scene {path} does not compile: {e}") from e
+  _general_frames(model, model.body("target").id)
   check_model(model, cfg)
   return model
+
+
+def _general_frames(m, body):
+  """Marks a body's inertial, geom and site frames as not coinciding with the body frame."""
+  none = int(mujoco.mjtSameFrame.mjSAMEFRAME_NONE)
+  m.body_sameframe[body] = none
+  m.geom_sameframe[m.geom_bodyid == body] = none
+  m.site_sameframe[m.site_bodyid == body] = none
 
 
 def _free_dofs(model, joint_name):

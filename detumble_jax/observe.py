@@ -65,3 +65,15 @@ def sanitize(obs):
   """Replaces non-finite entries by zero so that no NaN reaches the policy."""
   xp = xp_of(obs)
   return xp.where(xp.isfinite(obs), obs, 0.0)
+
+
+def implausible(qpos, qvel, kin: Kinematics, idx, term):
+  """True where the physics state is non-finite or implausibly fast (term: the limits)."""
+  xp = xp_of(qpos, qvel)
+  finite = xp.all(xp.isfinite(qpos)) & xp.all(xp.isfinite(qvel))
+  sq = lambda v: xp.sum(v * v)
+  speed2 = xp.maximum(sq(kin.v_base), sq(kin.v_deb))
+  rate2 = xp.maximum(sq(kin.w_base), sq(kin.w_deb))
+  too_fast = ((speed2 > term.max_body_speed ** 2) | (rate2 > term.max_body_rate ** 2)
+              | (xp.max(xp.abs(qvel[idx.arm_qvel])) > term.max_joint_speed))
+  return ~finite | too_fast

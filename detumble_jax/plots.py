@@ -65,3 +65,24 @@ def wrench_figure(time, wrench, png_path):
   fig.tight_layout()
   fig.savefig(png_path, dpi=100, format="png")
   plt.close(fig)
+
+
+def robustness_figure(conditions, mean_residual, success, png_path):
+  """Grouped bars per condition: mean of the four residuals (log) and success rate."""
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  kinds = list(mean_residual)
+  x = np.arange(len(conditions))
+  width = 0.8 / len(kinds)
+  fig, ax = plt.subplots(2, 1, figsize=(12, 7), sharex=True)
+  for j, kind in enumerate(kinds):
+    ax[0].bar(x + j * width, mean_residual[kind], width, label=kind)
+    ax[1].bar(x + j * width, [100 * s for s in success[kind]], width, label=kind)
+  ax[0].set_yscale("log")
+  ax[0].axhline(1e-3, color="k", lw=0.8, ls="--")
+  ax[0].set_ylabel("mean of |v_deb|, |v_base|, |w_deb|, |w_base|\nat 15 s (m/s, rad/s)")
+  ax[0].legend()
+  ax[1].set_ylabel("episodes with all four < 1e-3 (%)")
+  ax[1].set_xticks(x + width * (len(kinds) - 1) / 2, conditions, rotation=20)
+  fig.tight_layout()
+  fig.savefig(png_path, dpi=100, format="png")
+  plt.close(fig)

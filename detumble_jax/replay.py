@@ -11,6 +11,7 @@ stop are NaN.
 """
 
 import contextlib
+import math
 import types
 
 import mujoco
@@ -46,18 +47,6 @@ def subtree_masses(body_mass, parent):
   return total
 
 
-def unstable(qpos, qvel, kin, idx, term):
-  """NumPy twin of env.unstable (which is jax.numpy only): non-finite or implausibly fast."""
-  if not (np.isfinite(qpos).all() and np.isfinite(qvel).all()):
-    return True
-  # squared norms against squared limits: the same test, without the square roots
-  speed2 = max(kin.v_base @ kin.v_base, kin.v_deb @ kin.v_deb)
-  rate2 = max(kin.w_base @ kin.w_base, kin.w_deb @ kin.w_deb)
-  joint = np.abs(qvel[idx.arm_qvel]).max()
-  return bool(speed2 > term.max_body_speed ** 2 or rate2 > term.max_body_rate ** 2
-              or joint > term.max_joint_speed)
-
-
 def _ignore(_message):
   pass
 
@@ -73,38 +62,12 @@ def quiet_warnings():
     mujoco.set_mju_user_warning(old)
 
 
-def _general_frames(m, body):
-  """Marks a body's inertial, geom and site frames as not coinciding with the body frame."""
-  none = int(mujoco.mjtSameFrame.mjSAMEFRAME_NONE)
-  m.body_sameframe[body] = none
-  m.geom_sameframe[m.geom_bodyid == body] = none
-  m.site_sameframe[m.site_bodyid == body] = none
-
-
-def load_model(cfg):
-  """The scene with the target compiled as a general body, checked against the config.
-
-  MuJoCo compiles a free body whose CoM is its frame origin as 'simple': a constant
-  diagonal mass matrix (dof_M0), a sparsity without the rotation-translation coupling,
-  and xipos = xpos (body_sameframe). MJX uses none of these shortcuts, and they would
-  silently drop the per-episode mass, inertia and CoM written into the C model, so the
-  target is compiled with simple = 0 (identical otherwise) and its frames marked general.
-  """
-  model_lib.load_model(cfg)  # raises SceneError where the scene and the config disagree
-  spec = mujoco.MjSpec.from_file(str(model_lib.scene_path(cfg.scene)))
-  spec.body("target").simple = 0
-  m = spec.compile()
-  model_lib.check_model(m, cfg)
-  _general_frames(m, m.body("target").id)
-  return m
-
-
 class Replayer:
   """The scene in C MuJoCo (one MjModel and MjData) and the static data the loop reads."""
 
   def __init__(self, cfg):
     self.cfg = plain(cfg)
-    self.model = load_model(self.cfg)
+    self.model = model_lib.load_model(self.cfg)
     self.data = mujoco.MjData(self.model)
     self.idx = model_lib.scene_index(self.model)
     self.nominal_inertia = model_lib.nominal_target_inertia(self.model)
@@ -167,20 +130,28 @@ def momentum(m, d):
   return d.subtree_linvel[0] * m.body_subtreemass[0], np.array(d.subtree_angmom[0])
 
 
-def _bad_state(d):
+def _bad_state(warnings):
   """True once MuJoCo has met (and reset) a non-finite state in this episode."""
-  return any(d.warning[w].number for w in BAD_STATE_WARNINGS)
+  return any(w.number for w in warnings)
+
+
+def _index(ix):
+  """A contiguous index array as a slice (a view, no fancy-indexing copy)."""
+  ix = np.asarray(ix)
+  if len(ix) and np.array_equal(ix, np.arange(ix[0], ix[0] + len(ix))):
+    return slice(int(ix[0]), int(ix[0]) + len(ix))
+  return ix
 
 
 def _substeps(m, d, n, arm_qvel, servo, dt):
   """n physics steps; returns the arm work sum_j |tau_j qdot_j| dt over them (J)."""
   work = 0.0
   for _ in range(n):
-    qdot = d.qvel[arm_qvel]
+    qdot = np.abs(d.qvel[arm_qvel])  # a copy: the pre-step joint rates
     mujoco.mj_step(m, d)
     # actuator_force is computed from the same pre-step state as qdot
-    work += float(np.abs(d.actuator_force[servo] * qdot).sum())
-  return work * dt
+    work += np.abs(d.actuator_force[servo]) @ qdot
+  return float(work) * dt
 
 
 def _records(steps, nq, nv):
@@ -193,8 +164,7 @@ def _records(steps, nq, nv):
              action=nan(steps, control.N_JOINTS + control.N_WRENCH),
              wrench=nan(steps, control.N_WRENCH), joint_torque=nan(steps, control.N_JOINTS),
              arm_work=nan(steps), reward=nan(steps), collisions=nan(steps),
-             unstable=np.zeros(steps, bool))
-  rec.update({f"reward/{t}": nan(steps) for t in rewards.TERMS})
+             reward_terms=nan(steps, len(rewards.TERMS)), unstable=np.zeros(steps, bool))
   return rec
 
 
@@ -212,8 +182,7 @@ def _store_step(rec, k, action, ctrl, tau, work, terms, reward, n_col):
   rec["action"][k], rec["wrench"][k] = action, ctrl[control.N_JOINTS:]
   rec["joint_torque"][k], rec["arm_work"][k] = tau, work
   rec["reward"][k], rec["collisions"][k] = reward, n_col
-  for name, value in terms.items():
-    rec[f"reward/{name}"][k] = value
+  rec["reward_terms"][k] = [terms[name] for name in rewards.TERMS]
 
 
 def _loop(rp, draw, policy, noise, steps, rec):
@@ -221,6 +190,8 @@ def _loop(rp, draw, policy, noise, steps, rec):
   cfg, m, d, idx = rp.cfg, rp.model, rp.data, rp.idx
   com = np.asarray(draw.com, np.float64)
   dt, n_sub = cfg.timing.physics_dt, cfg.timing.substeps
+  arm_qpos, arm_qvel, servo = (_index(i) for i in (idx.arm_qpos, idx.arm_qvel, idx.servo_actuators))
+  warnings = [d.warning[w] for w in BAD_STATE_WARNINGS]  # live views of the counters
   kin = rp.kinematics(com)
   prev_action = np.zeros(control.N_JOINTS + control.N_WRENCH)
   unit_wrench = np.zeros(control.N_WRENCH)
@@ -229,16 +200,16 @@ def _loop(rp, draw, policy, noise, steps, rec):
   _store_state(rec, 0, d, kin, obs)
   for k in range(steps):
     action = np.asarray(policy(obs), np.float64)
-    ctrl, unit_wrench = control.actuator_controls(d.qpos[idx.arm_qpos], action, unit_wrench, cfg)
+    ctrl, unit_wrench = control.actuator_controls(d.qpos[arm_qpos], action, unit_wrench, cfg)
     d.ctrl[:] = ctrl
-    work = _substeps(m, d, n_sub, idx.arm_qvel, idx.servo_actuators, dt)
-    sim_bad = _bad_state(d)
+    work = _substeps(m, d, n_sub, arm_qvel, servo, dt)
+    sim_bad = _bad_state(warnings)
     kin = rp.kinematics(com)
     a = np.clip(action, -1.0, 1.0)
     n_col = model_lib.colliding_pairs_cpu(m, d)
-    tau = np.array(d.actuator_force[idx.servo_actuators])
+    tau = np.array(d.actuator_force[servo])
     terms = rewards.reward_terms(kin, tau, a, prev_action, unit_wrench, n_col, cfg.reward)
-    bad = sim_bad or unstable(d.qpos, d.qvel, kin, idx, cfg.termination)
+    bad = sim_bad or bool(observe.implausible(d.qpos, d.qvel, kin, idx, cfg.termination))
     obs = observe.sanitize(observe.observation(kin, base_twist, noise[k + 1], a, cfg))
     reward = 0.0 if bad else float(rewards.total_reward(terms))
     _store_step(rec, k, action, ctrl, tau, work, terms, reward, n_col)
@@ -271,6 +242,7 @@ def run_episode(rp, draw, policy, noise, steps=None):
     done = _loop(rp, draw, policy, noise, steps, rec)
     stable = not rec["unstable"].any()
     p1, l1 = momentum(m, d) if stable else (np.full(3, np.nan), np.full(3, np.nan))
+  rec.update({f"reward/{t}": rec["reward_terms"][:, i] for i, t in enumerate(rewards.TERMS)})
   rec.update(
       time=np.arange(steps + 1) * rp.policy_dt, steps=done, mass_total=mass_total,
       p0=p0, L0=l0, p_final=p1, L_final=l1, v_com_final=p1 / mass_total,

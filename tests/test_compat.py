@@ -10,7 +10,7 @@ from detumble_jax import compat
 
 
 def test_present_after_import():
-  import detumble_jax  # pylint: disable=import-outside-toplevel,unused-import
+  import detumble_jax.env  # pylint: disable=import-outside-toplevel,unused-import
   assert callable(jax.device_put_replicated)
 
 

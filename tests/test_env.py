@@ -34,10 +34,11 @@ def draw(env, v0, w0):
                               env._nominal_inertia, env.config)  # pylint: disable=protected-access
 
 
-def start(env, v0, w0, key=0):
-  """A reset state with a chosen target motion."""
+def start(env, v0, w0, key=0, com=(0.0, 0.0, 0.0)):
+  """A reset state with a chosen target motion (and CoM offset, m, target frame)."""
   k1, k2 = jax.random.split(jax.random.PRNGKey(key))
-  return env.reset_from_draw(k1, draw(env, v0, w0), 0, 1.0, k2)
+  d = draw(env, v0, w0)._replace(com=jp.asarray(com, jp.float32))
+  return env.reset_from_draw(k1, d, 0, 1.0, k2)
 
 
 def cpu_data(env, state):
@@ -105,7 +106,8 @@ def test_random_actions_at_three_times_max_velocity_stay_finite(env, vstep):
 
 
 def test_zero_wrench_conserves_linear_momentum(env, step):
-  s = start(env, [0.01, 0.01, -0.01], [0.05, -0.05, 0.05])
+  # the CoM offset at the corner of its range: the target must be a general body
+  s = start(env, [0.01, 0.01, -0.01], [0.05, -0.05, 0.05], com=(0.02, -0.02, 0.02))
   p0 = linear_momentum(env, s)
   np.testing.assert_allclose(p0, float(s.info["target_mass"]) * np.array([0.01, 0.01, -0.01]),
                              rtol=1e-5)

@@ -1,0 +1,215 @@
+"""The C MuJoCo replayer: parity with the MJX env, its physics on its own, no JAX on its path."""
+
+import pathlib
+import subprocess
+import sys
+import textwrap
+
+import jax
+from jax import numpy as jp
+import mujoco
+import numpy as np
+import pytest
+
+from detumble_jax import checkpoints, config as config_lib, env as env_lib, experiment
+from detumble_jax import initial, observe, replay, rewards
+from detumble_jax.env import DetumbleEnv
+from detumble_jax.policy import ZeroPolicy
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PARITY_STEPS = 60  # policy steps, 1.2 s
+# MJX runs float32 on the CPU, the replayer float64, and their Newton solvers (4 iterations)
+# stop at different points. Measured worst differences over 60-100 steps with full-range
+# random actions (CPU, jax 0.9.2): qpos 3e-6 rad or m, qvel 6e-5 (of up to 0.12),
+# observation 8e-5, reward 2.3e-3 (the wide kernel: 5 exp(-|v|^2 / 1e-4) turns a 1e-6 m/s
+# difference at 0.01 m/s into 1e-3). The bounds below leave a factor 4-7 over those.
+TOL = {"qpos": 2e-5, "qvel": 3e-4, "obs": 5e-4}
+REWARD_ATOL, REWARD_RTOL = 1e-2, 1e-3
+
+
+@pytest.fixture(scope="module")
+def smoke_cfg(smoke_run):
+  """The env config the smoke run saved."""
+  return experiment.from_dict(checkpoints.read_config(smoke_run)).env
+
+
+@pytest.fixture(scope="module")
+def mjx(smoke_cfg):
+  """The MJX env of the smoke config with jit'd reset_from_draw and step."""
+  env = DetumbleEnv(smoke_cfg)
+  return env, jax.jit(env.reset_from_draw), jax.jit(env.step)
+
+
+@pytest.fixture(scope="module")
+def rp(smoke_cfg):
+  return replay.Replayer(smoke_cfg)
+
+
+@pytest.fixture(scope="module")
+def rp_paper():
+  """The replayer of the default config (750-step episodes)."""
+  return replay.Replayer(config_lib.default_config())
+
+
+def env_noise(rng, k_noise, steps):
+  """DetumbleEnv's observation noise: reset's from k_noise, then one rng split per step."""
+  noise = [jax.random.normal(k_noise, (6,))]
+  for _ in range(steps):
+    rng, k = jax.random.split(rng)
+    noise.append(jax.random.normal(k, (6,)))
+  return np.asarray(jp.stack(noise), np.float64)
+
+
+def mjx_rollout(mjx, draw, actions, key=7):
+  """MJX states, observations and rewards of an open-loop episode, and the noise it drew."""
+  _, reset, step = mjx
+  rng, k_noise = jax.random.split(jax.random.PRNGKey(key))
+  jdraw = initial.TargetDraw(*(jp.asarray(x, jp.float32) for x in draw))
+  state = reset(rng, jdraw, jp.int32(0), jp.float32(1.0), k_noise)
+  out = {"qpos": [state.pipeline_state.qpos], "qvel": [state.pipeline_state.qvel],
+         "obs": [state.obs], "reward": [], **{f"reward/{t}": [] for t in rewards.TERMS}}
+  for a in actions:
+    state = step(state, jp.asarray(a, jp.float32))
+    for k in ("qpos", "qvel"):
+      out[k].append(getattr(state.pipeline_state, k))
+    out["obs"].append(state.obs)
+    out["reward"].append(state.reward)
+    for t in rewards.TERMS:
+      out[f"reward/{t}"].append(state.metrics[f"reward/{t}"])
+  out = {k: np.asarray(jp.stack(v), np.float64) for k, v in out.items()}
+  return out, env_noise(rng, k_noise, len(actions))
+
+
+def assert_parity(rp, mjx, draw, actions):
+  """The replayer and the MJX env agree on states, observations and rewards."""
+  ref, noise = mjx_rollout(mjx, draw, actions)
+  ep = replay.run_episode(rp, draw, replay.open_loop(actions), noise, steps=len(actions))
+  for k, tol in TOL.items():
+    np.testing.assert_allclose(ep[k], ref[k], rtol=0, atol=tol, err_msg=k)
+  for k in ["reward"] + [f"reward/{t}" for t in rewards.TERMS]:
+    np.testing.assert_allclose(ep[k], ref[k], rtol=REWARD_RTOL, atol=REWARD_ATOL, err_msg=k)
+  assert not ep["unstable"].any()
+
+
+def random_actions(seed, steps=PARITY_STEPS):
+  return np.random.default_rng(seed).uniform(-1.0, 1.0, (steps, 20))
+
+
+def test_replay_matches_mjx_env(rp, mjx):
+  """Same draw (random v0, w0, mass, inertia), actions and noise: same trajectory."""
+  draw = rp.draw(np.random.default_rng(3).random(initial.N_UNIFORMS))._replace(com=np.zeros(3))
+  assert_parity(rp, mjx, draw, random_actions(4))
+
+
+def test_replay_matches_mjx_env_with_com_offset(rp, mjx):
+  """The full randomized draw, CoM offset at the corner of its range."""
+  draw = rp.draw(np.random.default_rng(3).random(initial.N_UNIFORMS))
+  draw = draw._replace(com=np.full(3, rp.cfg.initial.com_offset))
+  assert_parity(rp, mjx, draw, np.zeros((20, 20)))
+
+
+def test_implausible_state_check_agrees_in_numpy_and_jax(rp):
+  """observe.implausible gives the same verdict on numpy (replay) and jax (env) arrays."""
+  d = mujoco.MjData(rp.model)
+  mujoco.mj_resetDataKeyframe(rp.model, d, rp.idx.keyframe)
+  term = rp.cfg.termination
+  cases = {"rest": (0, 0.0), "nan qpos": (None, np.nan), "fast base": (0, 1.5),
+           "fast target spin": (rp.idx.target_qvel[3], 3.5), "fast joint": (rp.idx.arm_qvel[2], 11.0),
+           "just below": (rp.idx.target_qvel[0], 0.99)}
+  for name, (dof, value) in cases.items():
+    qpos, qvel = np.array(d.qpos), np.zeros(rp.model.nv)
+    if dof is None:
+      qpos[0] = value
+    else:
+      qvel[dof] = value
+    kin = observe.read_kinematics(qpos, qvel, rp.idx, rp.base_com, rp.nominal_ipos)
+    jkin = observe.read_kinematics(jp.asarray(qpos), jp.asarray(qvel), rp.idx,
+                                   jp.asarray(rp.base_com), jp.asarray(rp.nominal_ipos))
+    expected = bool(observe.implausible(jp.asarray(qpos), jp.asarray(qvel), jkin, rp.idx, term))
+    assert bool(observe.implausible(qpos, qvel, kin, rp.idx, term)) == expected, name
+
+
+def test_target_is_compiled_general_and_params_are_restored(rp):
+  m, t = rp.model, rp.idx.target_body
+  assert m.body_simple[t] == 0 and m.body_sameframe[t] == 0
+  np.testing.assert_allclose(replay.subtree_masses(m.body_mass, m.body_parentid), m.body_subtreemass)
+  before = [np.array(a) for a in (m.body_mass, m.body_inertia, m.body_ipos, m.body_subtreemass)]
+  draw = rp.draw(np.full(initial.N_UNIFORMS, 0.9))
+  with replay.target_params(rp, draw):
+    assert m.body_mass[t] == pytest.approx(draw.mass)
+    assert m.body_subtreemass[0] == pytest.approx(before[0].sum() - before[0][t] + draw.mass)
+  for a, b in zip(before, (m.body_mass, m.body_inertia, m.body_ipos, m.body_subtreemass)):
+    np.testing.assert_array_equal(a, b)
+
+
+def test_randomized_target_conserves_momentum(rp):
+  """Zero wrench: p and L stay at the draw's values, CoM offset and all (0.8 s)."""
+  draw = rp.draw(np.random.default_rng(11).random(initial.N_UNIFORMS))
+  draw = draw._replace(com=np.array([0.02, -0.02, 0.015]))
+  ep = replay.run_episode(rp, draw, ZeroPolicy(), np.zeros((41, 6)), steps=40)
+  np.testing.assert_allclose(ep["p0"], draw.mass * draw.v0, rtol=1e-9)
+  np.testing.assert_allclose(ep["v_deb"][0], draw.v0, atol=1e-12)
+  np.testing.assert_allclose(ep["w_deb"][0], draw.w0, atol=1e-12)
+  # implicitfast's O(dt) error while the soft welds catch the target, as in test_scene
+  np.testing.assert_allclose(ep["p_final"], ep["p0"], atol=1e-4 * np.linalg.norm(ep["p0"]))
+  np.testing.assert_allclose(ep["L_final"], ep["L0"], atol=1e-4 * np.linalg.norm(ep["L0"]))
+
+
+def test_zero_policy_shares_momentum(rp_paper):
+  """15 s without wrench: the coupled system moves at m_deb v0 / M and turns as one body."""
+  rp = rp_paper
+  draw = rp.draw(np.random.default_rng(5).random(initial.N_UNIFORMS))
+  steps = rp.cfg.timing.episode_steps
+  ep = replay.run_episode(rp, draw, ZeroPolicy(), np.random.default_rng(6).normal(size=(steps + 1, 6)))
+  total = float(rp.model.body_subtreemass[0]) - rp.cfg.platform.target_mass + draw.mass
+  assert ep["mass_total"] == pytest.approx(total)
+  np.testing.assert_allclose(ep["v_com_final"], draw.mass * draw.v0 / total,
+                             rtol=0, atol=1e-4 * np.linalg.norm(draw.v0) * draw.mass / total)
+  np.testing.assert_allclose(ep["w_deb"][-1], ep["w_base"][-1],
+                             atol=1e-2 * np.linalg.norm(ep["w_base"][-1]))
+  assert np.all(ep["wrench"] == 0.0) and not ep["unstable"].any()
+
+
+@pytest.mark.parametrize("v0", [[np.nan, 0.0, 0.0], [5.0, 0.0, 0.0]], ids=["nan", "too-fast"])
+def test_bad_state_stops_the_episode(rp, v0, tmp_path, monkeypatch):
+  """A non-finite or implausibly fast state ends the episode as unstable, quietly."""
+  monkeypatch.chdir(tmp_path)
+  draw = rp.nominal(np.asarray(v0), np.zeros(3))
+  ep = replay.run_episode(rp, draw, ZeroPolicy(), np.zeros((11, 6)), steps=10)
+  assert ep["steps"] == 1 and ep["unstable"][0] and ep["reward"][0] == 0.0
+  assert np.isnan(ep["reward"][1:]).all() and np.isnan(ep["v_deb"][2:]).all()
+  assert np.isnan(ep["p_final"]).all()
+  assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def test_episode_is_deterministic(rp):
+  draw = rp.draw(np.random.default_rng(8).random(initial.N_UNIFORMS))
+  noise = np.random.default_rng(9).normal(size=(11, 6))
+  a = replay.run_episode(rp, draw, replay.open_loop(random_actions(1, 10)), noise, steps=10)
+  b = replay.run_episode(rp, draw, replay.open_loop(random_actions(1, 10)), noise, steps=10)
+  for k in ("qpos", "qvel", "obs", "reward", "arm_work"):
+    np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_replay_path_needs_no_jax():
+  """replay, policy and metrics run an episode with jax unimportable (as in a worker)."""
+  script = textwrap.dedent(f"""
+      import sys, types
+      sys.modules["jax"] = None  # any 'import jax' now fails
+      pkg = types.ModuleType("detumble_jax")  # skip the package __init__ (it imports the env)
+      pkg.__path__ = [{str(ROOT / "detumble_jax")!r}]
+      sys.modules["detumble_jax"] = pkg
+      import numpy as np
+      from detumble_jax import config, metrics, policy, replay
+      rp = replay.Replayer(config.default_config())
+      rng = np.random.default_rng(0)
+      layers = [(rng.normal(size=(66, 8)), np.zeros(8)), (rng.normal(size=(8, 40)), np.zeros(40))]
+      pol = policy.MlpPolicy(layers, np.zeros(66), np.ones(66), "tanh")
+      draw = rp.draw(rng.random(13))
+      ep = replay.run_episode(rp, draw, pol, rng.normal(size=(6, 6)), steps=5)
+      print(metrics.episode_summary(ep, rp.policy_dt)["steps"])
+  """)
+  out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT,
+                       timeout=120, check=False)
+  assert out.returncode == 0, out.stderr
+  assert out.stdout.strip().splitlines()[-1] == "5"

@@ -8,11 +8,41 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 import pytest  # pylint: disable=wrong-import-position
 
 
+@pytest.fixture(scope="session", autouse=True)
+def xla_cache(tmp_path_factory):
+  """A persistent compile cache private to this test session (CPU programs compile slowly)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("xla")))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+  yield
+
+
 @pytest.fixture(scope="session")
 def env():
   """The default DetumbleEnv (full initial-velocity ranges)."""
   import detumble_jax  # pylint: disable=import-outside-toplevel
   return detumble_jax.DetumbleEnv()
+
+
+@pytest.fixture(scope="session")
+def step(env):
+  """jit(env.step), compiled once for every test module."""
+  import jax  # pylint: disable=import-outside-toplevel
+  return jax.jit(env.step)
+
+
+@pytest.fixture(scope="session")
+def vstep(env):
+  """jit(vmap(env.step)), compiled once per batch size for every test module."""
+  import jax  # pylint: disable=import-outside-toplevel
+  return jax.jit(jax.vmap(env.step))
+
+
+@pytest.fixture(scope="session")
+def vreset(env):
+  """jit(vmap(env.reset))."""
+  import jax  # pylint: disable=import-outside-toplevel
+  return jax.jit(jax.vmap(env.reset))
 
 
 @pytest.fixture(scope="session")

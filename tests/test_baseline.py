@@ -27,14 +27,13 @@ def params(env):
 
 
 @pytest.fixture(scope="module")
-def rollout(env):
+def rollout(env, vstep, vreset):
   """15 s episodes: the baseline on the first half of the batch, zero actions on the second."""
-  vstep = jax.jit(jax.vmap(env.step))
   policy = baseline.make_baseline_jax(env.config, env.mj_model)
   use = jp.repeat(jp.asarray([1.0, 0.0]), N_EPISODES)[:, None]
   act = jax.jit(lambda obs: jp.where(use > 0, jax.vmap(policy)(obs), 0.0))
   keys = jax.random.split(jax.random.PRNGKey(KEY), N_EPISODES)
-  state = jax.jit(jax.vmap(env.reset))(jp.concatenate([keys, keys]))  # paired initial states
+  state = vreset(jp.concatenate([keys, keys]))  # paired initial states
   peak, done, probe = 0.0, np.zeros(2 * N_EPISODES), None
   for t in range(env.config.timing.episode_steps):
     a = act(state.obs)

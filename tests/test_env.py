@@ -10,22 +10,7 @@ import pytest
 from detumble_jax import control, initial
 from detumble_jax.env import METRIC_KEYS
 
-N_ENVS = 4
-
-
-@pytest.fixture(scope="module")
-def step(env):
-  return jax.jit(env.step)
-
-
-@pytest.fixture(scope="module")
-def vstep(env):
-  return jax.jit(jax.vmap(env.step))
-
-
-@pytest.fixture(scope="module")
-def vreset(env):
-  return jax.jit(jax.vmap(env.reset))
+N_ENVS = 8  # the batch test_baseline steps too: one compile of vmap(step) serves both
 
 
 def draw(env, v0, w0):
@@ -91,7 +76,8 @@ def test_initial_state_matches_draw(env):
 def test_random_actions_at_three_times_max_velocity_stay_finite(env, vstep):
   cfg = env.config
   keys = jax.random.split(jax.random.PRNGKey(7), N_ENVS)
-  signs = jp.asarray([[1, 1, 1], [-1, 1, -1], [1, -1, -1], [-1, -1, 1]], jp.float32)
+  signs = jp.asarray([[sx, sy, sz] for sx in (1, -1) for sy in (1, -1) for sz in (1, -1)],
+                     jp.float32)  # every octant
   states = [start(env, 3 * cfg.initial.v_max * s, 3 * cfg.initial.w_max * s, key=i)
             for i, s in enumerate(signs)]
   state = jax.tree.map(lambda *x: jp.stack(x), *states)

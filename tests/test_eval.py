@@ -6,7 +6,6 @@ import pathlib
 import shutil
 import subprocess
 import sys
-import types
 
 import jax
 from jax import numpy as jp
@@ -69,15 +68,12 @@ def test_policy_rejects_a_mismatched_network(smoke_run):
     policy.from_tree(tree, cfg)
 
 
-def test_zero_and_baseline_policies(monkeypatch):
+def test_zero_and_baseline_policies():
+  from detumble_jax import config as config_lib, model  # pylint: disable=import-outside-toplevel
   assert np.array_equal(policy.make_policy("zero", None, None)(np.ones(66)), np.zeros(20))
-  if not (ROOT / "detumble_jax" / "baseline.py").exists():
-    with pytest.raises(policy.PolicyError, match="baseline.py"):
-      policy.make_policy("baseline", None, None)
-  fake = types.ModuleType("detumble_jax.baseline")
-  fake.make_baseline = lambda cfg, model: (lambda obs: np.full(20, 0.5))
-  monkeypatch.setitem(sys.modules, "detumble_jax.baseline", fake)
-  assert policy.make_policy("baseline", None, None)(np.zeros(66))[0] == 0.5
+  cfg = config_lib.default_config()
+  act = policy.make_policy("baseline", cfg, model.load_model(cfg))(np.zeros(66))
+  assert act.shape == (20,) and np.all(np.abs(act) <= 1.0)
   with pytest.raises(policy.PolicyError, match="unknown policy"):
     policy.make_policy("lqr", None, None)
 

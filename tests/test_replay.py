@@ -13,7 +13,6 @@ import pytest
 
 from detumble_jax import checkpoints, config as config_lib, env as env_lib, experiment
 from detumble_jax import initial, observe, replay, rewards
-from detumble_jax.env import DetumbleEnv
 from detumble_jax.policy import ZeroPolicy
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -34,10 +33,9 @@ def smoke_cfg(smoke_run):
 
 
 @pytest.fixture(scope="module")
-def mjx(smoke_cfg):
-  """The MJX env of the smoke config with jit'd reset_from_draw and step."""
-  env = DetumbleEnv(smoke_cfg)
-  return env, jax.jit(env.reset_from_draw), jax.jit(env.step)
+def mjx(env, step):
+  """The session's MJX env (default config) with jit'd reset_from_draw and step."""
+  return env, jax.jit(env.reset_from_draw), step
 
 
 @pytest.fixture(scope="module")
@@ -95,14 +93,16 @@ def random_actions(seed, steps=PARITY_STEPS):
   return np.random.default_rng(seed).uniform(-1.0, 1.0, (steps, 20))
 
 
-def test_replay_matches_mjx_env(rp, mjx):
+def test_replay_matches_mjx_env(rp_paper, mjx):
   """Same draw (random v0, w0, mass, inertia), actions and noise: same trajectory."""
+  rp = rp_paper
   draw = rp.draw(np.random.default_rng(3).random(initial.N_UNIFORMS))._replace(com=np.zeros(3))
   assert_parity(rp, mjx, draw, random_actions(4))
 
 
-def test_replay_matches_mjx_env_with_com_offset(rp, mjx):
+def test_replay_matches_mjx_env_with_com_offset(rp_paper, mjx):
   """The full randomized draw, CoM offset at the corner of its range."""
+  rp = rp_paper
   draw = rp.draw(np.random.default_rng(3).random(initial.N_UNIFORMS))
   draw = draw._replace(com=np.full(3, rp.cfg.initial.com_offset))
   assert_parity(rp, mjx, draw, np.zeros((20, 20)))

@@ -198,7 +198,8 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
       network_factory=network_factory(cfg.network),
       restore_params=None if restore is None else checkpoints.tree_to_params(restore),
       progress_fn=recorder.progress, policy_params_fn=recorder.save,
-      log_training_metrics=True, training_metrics_steps=int(interval), **kwargs)
+      log_training_metrics=cfg.run.get("log_training_metrics", True),
+      training_metrics_steps=int(interval), **kwargs)
   try:
     from detumble_jax import plots  # pylint: disable=import-outside-toplevel
     plots.training_curve(run_dir / "metrics.jsonl", run_dir / "training_curve.png")

@@ -61,5 +61,6 @@ def config() -> config_dict.ConfigDict:
       deterministic_eval=True,
       seed=0,
   ))
-  c.run = config_dict.ConfigDict(dict(keep_checkpoints=3))
+  # log_training_metrics: training-episode rows in metrics.jsonl (a host callback per step)
+  c.run = config_dict.ConfigDict(dict(keep_checkpoints=3, log_training_metrics=True))
   return c

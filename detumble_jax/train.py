@@ -91,7 +91,6 @@ class Recorder:
     self.cfg, self.run_dir, self.done_before, self.quiet = cfg, run_dir, done_before, quiet
     self.mngr = checkpoints.manager(run_dir, cfg.run.keep_checkpoints)
     self.t0 = time.time()
-    self.first_step_time = None
 
   def save(self, current_step, make_policy, params):
     """policy_params_fn: an Orbax checkpoint at every evaluation after the start."""
@@ -107,22 +106,14 @@ class Recorder:
   def progress(self, current_step, metrics):
     """progress_fn: one JSON line per evaluation (or training log) and a progress line."""
     steps = self.done_before + int(current_step)
-    elapsed = time.time() - self.t0
-    if any(k.startswith("episode/") for k in metrics):  # Brax's training-episode logger
-      row = {"source": "train", "env_steps": steps, "wall_s": elapsed,
-             "curriculum_level": level_at(self.cfg, steps)}
-      row.update({k: float(v) for k, v in metrics.items() if _is_scalar(v)})
-      with open(self.run_dir / "metrics.jsonl", "a") as f:
-        f.write(json.dumps(row) + "\n")
-      return
-    if current_step > 0 and self.first_step_time is None:
-      self.first_step_time = elapsed
-    row = {"source": "eval", "env_steps": steps, "wall_s": elapsed,
+    # Brax's training-episode logger reports 'episode/...' keys; evaluations 'eval/...'
+    source = "train" if any(k.startswith("episode/") for k in metrics) else "eval"
+    row = {"source": source, "env_steps": steps, "wall_s": time.time() - self.t0,
            "curriculum_level": level_at(self.cfg, steps)}
     row.update({k: float(v) for k, v in metrics.items() if _is_scalar(v)})
     with open(self.run_dir / "metrics.jsonl", "a") as f:
       f.write(json.dumps(row) + "\n")
-    if not self.quiet:
+    if source == "eval" and not self.quiet:
       print(progress_line(row, self.cfg.ppo.num_timesteps, self.done_before), flush=True)
 
 

@@ -41,6 +41,7 @@ import numpy as np
 from detumble_jax import model as model_lib
 from detumble_jax.arrays import xp_of
 from detumble_jax.control import N_JOINTS
+from detumble_jax.observe import decode_rates
 
 # --- default gains --------------------------------------------------------------------------
 # Tuned on MJX env episodes at full ranges (seeds jax.random.split(PRNGKey(1000), n), not the
@@ -235,7 +236,7 @@ def dead_zone(x, width):
 
 
 def momentum_estimate(obs, p: BaselineParams):
-  """Base-frame P (N s) and L about the combined CoM (N m s) from the observed rates."""
+  """Base-frame P (N s) and L about the combined CoM (N m s) from the decoded observation."""
   xp = xp_of(obs, *p)
   qdot = p.joint_rates * dead_zone(obs[32:46], p.rate_deadband)
   rates = xp.concatenate([obs[6:12], qdot])
@@ -260,7 +261,7 @@ def posture_command(q, qdot, p: BaselineParams):
 
 
 def baseline_action(obs, p: BaselineParams):
-  """The 20-float action in [-1, 1] from the 66-float observation."""
+  """The 20-float action in [-1, 1] from the 66-float observation, rates decoded (SI)."""
   xp = xp_of(obs, *p)
   momentum, angular = momentum_estimate(obs, p)
   action = xp.concatenate([posture_command(obs[18:32], obs[32:46], p),
@@ -277,10 +278,10 @@ def as_jax(p: BaselineParams) -> BaselineParams:
 def make_baseline(cfg, mj_model, **gains):
   """A numpy obs (66,) -> action (20,) callable (the replayer's policy)."""
   p = baseline_params(cfg, mj_model, **gains)
-  return lambda obs: baseline_action(np.asarray(obs, np.float64), p)
+  return lambda obs: baseline_action(decode_rates(np.asarray(obs, np.float64), cfg), p)
 
 
 def make_baseline_jax(cfg, mj_model, **gains):
   """A jit-able (and vmap-able) jax obs (66,) -> action (20,) function for the MJX env."""
   p = as_jax(baseline_params(cfg, mj_model, **gains))
-  return lambda obs: baseline_action(obs, p)
+  return lambda obs: baseline_action(decode_rates(obs, cfg), p)

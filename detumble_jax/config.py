@@ -17,6 +17,8 @@ PAPER_REWARD_WEIGHTS = dict(
     w_collision=-100.0,  # collision penalty
 )
 
+RATE_ENCODINGS = ("asinh", "linear")
+
 
 def default_config() -> config_dict.ConfigDict:
   """Returns a fresh config holding the paper's values as defaults."""
@@ -27,6 +29,12 @@ def default_config() -> config_dict.ConfigDict:
       physics_dt=0.005,  # s, 200 Hz physics (must equal the scene's timestep)
       substeps=4,  # physics steps per policy step: 50 Hz policy
       episode_steps=750,  # policy steps: 15 s
+  ))
+
+  # MJX solver settings, written over the scene's <option> at load (model.load_model).
+  c.solver = config_dict.ConfigDict(dict(
+      iterations=4,  # Newton iterations (max; MJX stops early when all converge)
+      ls_iterations=8,  # line-search iterations per Newton iteration (max)
   ))
 
   c.platform = config_dict.ConfigDict(dict(
@@ -72,6 +80,19 @@ def default_config() -> config_dict.ConfigDict:
       w_deb=1e-3,  # rad/s, 1-sigma per axis, target angular velocity estimate
   ))
 
+  # How the policy sees the rate entries obs[0:18] (velocities, accelerations): "asinh"
+  # gives asinh(x / scale), linear within one scale of rest and logarithmic beyond, so a
+  # residual of 1e-4 m/s is as visible as a tumble of 1e-2 (Brax's running normaliser,
+  # cumulative over the run, would otherwise size them by the early, fast episodes);
+  # "linear" gives Table I's raw SI values. observe.decode_rates inverts either.
+  c.observation = config_dict.ConfigDict(dict(
+      rate_encoding="asinh",
+      v_scale=1e-4,  # m/s
+      w_scale=1e-4,  # rad/s
+      a_scale=5e-3,  # m/s^2 (v_scale over one 20 ms policy step)
+      alpha_scale=5e-3,  # rad/s^2
+  ))
+
   c.reward = config_dict.ConfigDict(dict(
       **PAPER_REWARD_WEIGHTS,
       # Kernel widths (not in the paper): the squares of the largest per-axis initial
@@ -94,6 +115,8 @@ def validate(c: config_dict.ConfigDict) -> None:
       ("timing.physics_dt", c.timing.physics_dt > 0),
       ("timing.substeps", c.timing.substeps >= 1),
       ("timing.episode_steps", c.timing.episode_steps >= 1),
+      ("solver.iterations", c.solver.iterations >= 1),
+      ("solver.ls_iterations", c.solver.ls_iterations >= 1),
       ("platform.f_max", c.platform.f_max > 0),
       ("platform.tau_max", c.platform.tau_max > 0),
       ("platform.wrench_efficiency", len(c.platform.wrench_efficiency) == 6
@@ -111,6 +134,11 @@ def validate(c: config_dict.ConfigDict) -> None:
       ("curriculum.fixed_level", c.curriculum.fixed_level <= 1.0),
       ("noise.v_deb", c.noise.v_deb >= 0),
       ("noise.w_deb", c.noise.w_deb >= 0),
+      ("observation.rate_encoding", c.observation.rate_encoding in RATE_ENCODINGS),
+      ("observation.v_scale", c.observation.v_scale > 0),
+      ("observation.w_scale", c.observation.w_scale > 0),
+      ("observation.a_scale", c.observation.a_scale > 0),
+      ("observation.alpha_scale", c.observation.alpha_scale > 0),
       ("reward.sigma_v", c.reward.sigma_v > 0),
       ("reward.sigma_w", c.reward.sigma_w > 0),
   ]

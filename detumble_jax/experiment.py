@@ -94,6 +94,8 @@ def from_dict(d: dict) -> config_dict.ConfigDict:
   cfg = config_dict.ConfigDict(d)
   if isinstance(d.get("env"), dict):
     env = config_lib.default_config()
+    if "observation" not in d["env"]:  # saved before the rate encoding existed: Table I's raw rates
+      env.observation.rate_encoding = "linear"
     _merge(env, d["env"])
     cfg.env = env
   return cfg

@@ -39,7 +39,7 @@ def scene_path(name: str) -> pathlib.Path:
 
 
 def load_model(cfg) -> mujoco.MjModel:
-  """The MjModel of cfg.scene, the target compiled as a general body, checked against cfg.
+  """The MjModel of cfg.scene, the target compiled as a general body, cfg.solver applied.
 
   MuJoCo compiles a free body whose CoM is its frame origin as 'simple': a constant diagonal
   mass matrix, a sparsity without rotation-translation coupling, and xipos = xpos. The
@@ -57,6 +57,8 @@ def load_model(cfg) -> mujoco.MjModel:
   except ValueError as e:
     raise SceneError(f"scene {path} does not compile: {e}") from e
   _general_frames(model, model.body("target").id)
+  model.opt.iterations = cfg.solver.iterations
+  model.opt.ls_iterations = cfg.solver.ls_iterations
   check_model(model, cfg)
   return model
 

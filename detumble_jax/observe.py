@@ -12,6 +12,8 @@ Order and frames of the observation vector:
   [46:66] a_{t-1}          previous policy action (14 joint deltas, 6 wrench), unit range
 The base frame is the frame of an onboard sensor: the target estimate comes from the
 servicer's own tracking and the rates from its IMU, so both are expressed there.
+The rate entries [0:18] are encoded by cfg.observation (asinh(x / scale) by default,
+see config.py); decode_rates gives back the SI values.
 """
 
 from typing import NamedTuple
@@ -19,6 +21,7 @@ from typing import NamedTuple
 from detumble_jax.arrays import free_body_velocity, quat_to_mat, xp_of
 
 OBS_SIZE = 66
+N_RATES = 18  # obs[0:18]: the encoded velocities and accelerations
 
 
 class Kinematics(NamedTuple):
@@ -52,13 +55,36 @@ def observation(kin: Kinematics, prev_base_twist, noise_unit, prev_action, cfg):
   accel = (twist - prev_base_twist) / policy_dt
   sigma = xp.asarray([cfg.noise.v_deb] * 3 + [cfg.noise.w_deb] * 3)
   noisy = xp.concatenate([kin.v_deb, kin.w_deb]) + sigma * noise_unit
-  obs = xp.concatenate([
+  rates = xp.concatenate([
       rt @ noisy[0:3], rt @ noisy[3:6],
       rt @ kin.v_base, rt @ kin.w_base,
       rt @ accel[0:3], rt @ accel[3:6],
-      kin.q, kin.qdot, prev_action,
   ])
-  return obs
+  return xp.concatenate([encode_rates(rates, cfg), kin.q, kin.qdot, prev_action])
+
+
+def rate_scales(cfg, xp):
+  """Per-entry scale of obs[0:18]: (v, w) of the target, (v, w) of the base, (a, alpha)."""
+  o = cfg.observation
+  return xp.asarray([o.v_scale] * 3 + [o.w_scale] * 3 + [o.v_scale] * 3 + [o.w_scale] * 3
+                    + [o.a_scale] * 3 + [o.alpha_scale] * 3)
+
+
+def encode_rates(rates, cfg):
+  """The 18 SI rates as the policy sees them (cfg.observation.rate_encoding)."""
+  if cfg.observation.rate_encoding == "linear":
+    return rates
+  xp = xp_of(rates)
+  return xp.arcsinh(rates / rate_scales(cfg, xp))
+
+
+def decode_rates(obs, cfg):
+  """The observation with obs[0:18] back in SI units (m/s, rad/s, m/s^2, rad/s^2)."""
+  if cfg.observation.rate_encoding == "linear":
+    return obs
+  xp = xp_of(obs)
+  rates = xp.sinh(obs[..., :N_RATES]) * rate_scales(cfg, xp)
+  return xp.concatenate([rates, obs[..., N_RATES:]], axis=-1)
 
 
 def sanitize(obs):

@@ -96,19 +96,24 @@ def main(argv=None) -> int:
   p.add_argument("--ppo-iterations", type=int, default=4)
   p.add_argument("--set", dest="overrides", action="append", default=[])
   p.add_argument("--out", default="bench")
+  p.add_argument("--tag", default="", help="suffix of the JSON file name (a variant's name)")
   args = p.parse_args(argv)
   import jax  # pylint: disable=import-outside-toplevel
   import detumble_jax  # pylint: disable=import-outside-toplevel
-  from detumble_jax import train  # pylint: disable=import-outside-toplevel
+  from detumble_jax import experiment, train  # pylint: disable=import-outside-toplevel
   train.enable_compile_cache()
   dev = jax.devices()[0]
-  env = detumble_jax.DetumbleEnv()
+  cfg = experiment.load("paper")
+  for o in args.overrides:
+    experiment.apply_override(cfg, o)
+  env = detumble_jax.DetumbleEnv(cfg.env)
   result = {"device": dev.device_kind, "platform": dev.platform, "device_count": jax.device_count(),
             "commit": commit(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-            "jax": jax.__version__, "physics": [], "ppo": []}
+            "jax": jax.__version__, "overrides": list(args.overrides), "physics": [], "ppo": []}
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
-  name = f"{dev.device_kind.replace(' ', '_')}-{datetime.date.today().isoformat()}.json"
+  tag = f"-{args.tag}" if args.tag else ""
+  name = f"{dev.device_kind.replace(' ', '_')}-{datetime.date.today().isoformat()}{tag}.json"
   for n in args.envs:
     result["physics"].append(bench_physics(env, n, args.physics_steps))
     print(json.dumps(result["physics"][-1]), flush=True)

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from detumble_jax import baseline
+from detumble_jax import baseline, observe
 from detumble_jax.env import RESIDUALS
 
 N_EPISODES = 4  # per policy; the baseline and the zero policy share one batch of 8
@@ -59,7 +59,7 @@ def true_momentum(env, state, i):
 
 
 def random_observations(params, n, scale, seed=0):
-  """n float32 observations around the capture posture; `scale` multiplies the deviations.
+  """n float32 observations (SI rates) around the capture posture; `scale` multiplies the deviations.
 
   At scale 1 they are post-capture sized (mostly unsaturated commands), at 1e3 all saturate.
   """
@@ -70,6 +70,12 @@ def random_observations(params, n, scale, seed=0):
   obs[:, 18:32] += params.q_capture
   obs[:, 46:] = np.clip(obs[:, 46:], -1, 1)
   return obs.astype(np.float32)
+
+
+def encoded(obs, cfg):
+  """Observations with SI rates as the env emits them (cfg.observation's encoding)."""
+  rates = observe.encode_rates(obs[:, :observe.N_RATES].astype(np.float64), cfg)
+  return np.concatenate([rates, obs[:, observe.N_RATES:]], axis=1).astype(np.float32)
 
 
 def test_rigid_block_of_the_momentum_map_is_the_composite_body(params):
@@ -91,7 +97,8 @@ def test_momentum_estimate_matches_mujoco(env, params, rollout):
   probe = rollout["probe"]
   for i in range(N_EPISODES, 2 * N_EPISODES):  # the zero-action half: still moving
     p_true, l_true = true_momentum(env, probe, i)
-    p_est, l_est = baseline.momentum_estimate(np.asarray(probe.obs[i], np.float64), params)
+    obs = observe.decode_rates(np.asarray(probe.obs[i], np.float64), env.config)
+    p_est, l_est = baseline.momentum_estimate(obs, params)
     np.testing.assert_allclose(p_est, p_true, atol=0.01 * np.abs(p_true).max())
     np.testing.assert_allclose(l_est, l_true, atol=0.01 * np.abs(l_true).max())
 
@@ -111,7 +118,8 @@ def test_actions_stay_in_range(env, params, rollout):
   for scale in (1.0, 1e3):  # typical and saturating rates
     obs = random_observations(params, 256, scale, seed=1)
     ours = np.stack([baseline.baseline_action(o.astype(np.float64), params) for o in obs])
-    assert np.all(np.abs(ours) <= 1.0) and np.all(np.abs(np.asarray(policy(obs))) <= 1.0)
+    theirs = np.asarray(policy(encoded(obs, env.config)))
+    assert np.all(np.abs(ours) <= 1.0) and np.all(np.abs(theirs) <= 1.0)
     if scale > 1:
       assert np.abs(ours).max(axis=0).min() == pytest.approx(1.0)  # every channel saturates
 
@@ -120,7 +128,7 @@ def test_numpy_and_jax_forms_agree(env, params):
   numpy_policy = baseline.make_baseline(env.config, env.mj_model)
   jax_policy = jax.jit(jax.vmap(baseline.make_baseline_jax(env.config, env.mj_model)))
   for scale in (1.0, 30.0):
-    obs = random_observations(params, 256, scale)
+    obs = encoded(random_observations(params, 256, scale), env.config)
     ours = np.stack([numpy_policy(o) for o in obs])
     assert np.abs(ours).max() > 0.05  # not trivially zero
     np.testing.assert_allclose(np.asarray(jax_policy(obs)), ours, atol=1e-5, rtol=0)

@@ -13,6 +13,9 @@ import orbax.checkpoint as ocp
 
 CONFIG_FILE = "config.json"
 CKPT_DIR = "checkpoints"
+# <run>/best/ holds the checkpoint whose evaluation scored best (metrics.paper_ratio) and a
+# copy of config.json: a checkpoint directory of its own, for eval --checkpoint <run>/best.
+BEST_DIR = "best"
 
 
 class CheckpointError(ValueError):
@@ -48,7 +51,7 @@ def _to_numpy(tree):
 
 
 def manager(run_dir, keep: int = 3) -> ocp.CheckpointManager:
-  """The run's checkpoint manager."""
+  """The checkpoint manager of a run (or of its best/) directory."""
   path = pathlib.Path(run_dir).resolve() / CKPT_DIR
   return ocp.CheckpointManager(
       path, options=ocp.CheckpointManagerOptions(max_to_keep=keep, create=True))

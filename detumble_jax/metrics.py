@@ -13,6 +13,11 @@ PAPER = {"v_deb": (1.7e-3, 0.7e-3), "v_base": (1.6e-3, 0.6e-3),
          "w_deb": (1.4e-3, 0.7e-3), "w_base": (1.1e-3, 0.4e-3)}
 
 
+def paper_ratio(finals) -> float:
+  """Mean over the four residuals of final / the paper's mean: 1 matches the paper, lower beats it."""
+  return float(np.mean([finals[k] / PAPER[k][0] for k in RESIDUALS]))
+
+
 def residual_norms(ep):
   """(T+1, 4) norms of v_deb, v_base, w_deb, w_base at every policy step."""
   return np.stack([np.linalg.norm(ep[k], axis=-1) for k in RESIDUALS], axis=-1)

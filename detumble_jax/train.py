@@ -90,6 +90,9 @@ class Recorder:
     from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
     self.cfg, self.run_dir, self.done_before, self.quiet = cfg, run_dir, done_before, quiet
     self.mngr = checkpoints.manager(run_dir, cfg.run.keep_checkpoints)
+    self.best_mngr = checkpoints.manager(run_dir / checkpoints.BEST_DIR, 1)
+    self.best_score = best_score(run_dir)
+    self.pending = None  # (env steps, params, meta) saved, not yet evaluated
     self.t0 = time.time()
 
   def save(self, current_step, make_policy, params):
@@ -102,6 +105,26 @@ class Recorder:
     meta = {"env_steps": steps, "num_timesteps": self.cfg.ppo.num_timesteps,
             "curriculum_level": level_at(self.cfg, steps), "wall_s": time.time() - self.t0}
     checkpoints.save(self.mngr, steps, params, meta)
+    self.pending = (steps, params, meta)
+
+  def keep_if_best(self, row):
+    """Copies the checkpoint just evaluated into best/ when its evaluation beats the others.
+
+    Brax evaluates the parameters right after handing them to policy_params_fn, so the
+    eval row of a step scores the checkpoint saved at that step.
+    """
+    from detumble_jax import checkpoints, metrics  # pylint: disable=import-outside-toplevel
+    if self.pending is None or self.pending[0] != row["env_steps"]:
+      return
+    finals = {k: row.get(f"eval/episode_final/{k}") for k in metrics.RESIDUALS}
+    if any(v is None for v in finals.values()):
+      return
+    score = metrics.paper_ratio(finals)
+    steps, params, meta = self.pending
+    self.pending = None
+    if score < self.best_score:
+      self.best_score = score
+      checkpoints.save(self.best_mngr, steps, params, {**meta, "paper_ratio": score})
 
   def progress(self, current_step, metrics):
     """progress_fn: one JSON line per evaluation (or training log) and a progress line."""
@@ -113,8 +136,20 @@ class Recorder:
     row.update({k: float(v) for k, v in metrics.items() if _is_scalar(v)})
     with open(self.run_dir / "metrics.jsonl", "a") as f:
       f.write(json.dumps(row) + "\n")
+    if source == "eval":
+      self.keep_if_best(row)
     if source == "eval" and not self.quiet:
       print(progress_line(row, self.cfg.ppo.num_timesteps, self.done_before), flush=True)
+
+
+def best_score(run_dir) -> float:
+  """The paper ratio of the run's best/ checkpoint so far (inf when it has none)."""
+  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
+  try:
+    _, _, meta = checkpoints.latest(pathlib.Path(run_dir) / checkpoints.BEST_DIR)
+  except checkpoints.CheckpointError:
+    return math.inf
+  return float(meta.get("paper_ratio", math.inf))
 
 
 def _is_scalar(v):
@@ -161,7 +196,10 @@ def run(args) -> pathlib.Path:
     print(f"run {run_dir} is already complete ({done_before} env steps)")
     return run_dir
   schedule(cfg, 0)
-  (run_dir / checkpoints.CONFIG_FILE).write_text(experiment.to_json(cfg))
+  saved = experiment.to_json(cfg)
+  (run_dir / checkpoints.CONFIG_FILE).write_text(saved)
+  (run_dir / checkpoints.BEST_DIR).mkdir(exist_ok=True)
+  (run_dir / checkpoints.BEST_DIR / checkpoints.CONFIG_FILE).write_text(saved)
   schedule(cfg, done_before)
   train_with_brax(cfg, run_dir, done_before, remaining, restore, args.quiet)
   return run_dir

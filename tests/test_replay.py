@@ -82,6 +82,9 @@ def assert_parity(rp, mjx, draw, actions):
   """The replayer and the MJX env agree on states, observations and rewards."""
   ref, noise = mjx_rollout(mjx, draw, actions)
   ep = replay.run_episode(rp, draw, replay.open_loop(actions), noise, steps=len(actions))
+  # observations compared in SI units: the asinh encoding magnifies rates near rest 1e4 times
+  si = lambda o: observe.decode_rates(o, rp.cfg)
+  ep, ref = {**ep, "obs": si(ep["obs"])}, {**ref, "obs": si(ref["obs"])}
   for k, tol in TOL.items():
     np.testing.assert_allclose(ep[k], ref[k], rtol=0, atol=tol, err_msg=k)
   for k in ["reward"] + [f"reward/{t}" for t in rewards.TERMS]:

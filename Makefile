@@ -17,7 +17,7 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	touch $@
 
 test: $(INSTALL)
-	JAX_PLATFORMS=cpu $(PY) -m pytest -q tests
+	JAX_PLATFORMS=cpu $(PY) -m pytest -q --durations=15 tests
 
 train: $(INSTALL)
 	$(PY) -m detumble_jax.train --exp paper $(ARGS)

@@ -87,7 +87,7 @@ def default_config() -> config_dict.ConfigDict:
   # "linear" gives Table I's raw SI values. observe.decode_rates inverts either.
   c.observation = config_dict.ConfigDict(dict(
       rate_encoding="asinh",
-      v_scale=1e-4,  # m/s
+      v_scale=1e-4,  # m/s (the target estimate's scale is at least its noise, c.noise)
       w_scale=1e-4,  # rad/s
       a_scale=5e-3,  # m/s^2 (v_scale over one 20 ms policy step)
       alpha_scale=5e-3,  # rad/s^2

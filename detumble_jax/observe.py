@@ -64,9 +64,14 @@ def observation(kin: Kinematics, prev_base_twist, noise_unit, prev_action, cfg):
 
 
 def rate_scales(cfg, xp):
-  """Per-entry scale of obs[0:18]: (v, w) of the target, (v, w) of the base, (a, alpha)."""
-  o = cfg.observation
-  return xp.asarray([o.v_scale] * 3 + [o.w_scale] * 3 + [o.v_scale] * 3 + [o.w_scale] * 3
+  """Per-entry scale of obs[0:18]: (v, w) of the target, (v, w) of the base, (a, alpha).
+
+  The target estimate is scaled by its noise where that is coarser than the scale: finer
+  than the noise there is nothing to resolve, and the noise then reads as about +-1.
+  """
+  o, n = cfg.observation, cfg.noise
+  v_deb, w_deb = max(o.v_scale, n.v_deb), max(o.w_scale, n.w_deb)
+  return xp.asarray([v_deb] * 3 + [w_deb] * 3 + [o.v_scale] * 3 + [o.w_scale] * 3
                     + [o.a_scale] * 3 + [o.alpha_scale] * 3)
 
 

@@ -4,6 +4,9 @@ import os
 import pathlib
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The suite is compile-bound (tiny batches, MJX programs): XLA:CPU's backend optimisations
+# cost a third of each compile and buy little at these sizes.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
 
 import pytest  # pylint: disable=wrong-import-position
 

@@ -9,7 +9,7 @@ from jax import numpy as jp
 import numpy as np
 import pytest
 
-from detumble_jax import checkpoints, experiment, train
+from detumble_jax import checkpoints, experiment, metrics, train
 
 
 def rows(run_dir):
@@ -41,6 +41,17 @@ def test_smoke_run_writes_everything(smoke_run):
   for key in ("eval/episode_reward", "eval/episode_reward/wide", "eval/episode_final/v_deb",
               "curriculum_level"):
     assert key in evals[-1], key
+
+
+def test_best_checkpoint_is_the_best_evaluated_one(smoke_run):
+  """best/ holds the checkpoint whose evaluation had the lowest paper ratio, and the config."""
+  scored = {r["env_steps"]: metrics.paper_ratio(
+      {k: r[f"eval/episode_final/{k}"] for k in metrics.RESIDUALS})
+            for r in rows(smoke_run) if r["source"] == "eval" and r["env_steps"] > 0}
+  best_step = min(scored, key=scored.get)
+  step, _, meta = checkpoints.latest(smoke_run / checkpoints.BEST_DIR)
+  assert step == best_step and meta["paper_ratio"] == pytest.approx(scored[best_step])
+  assert checkpoints.read_config(smoke_run / checkpoints.BEST_DIR) == checkpoints.read_config(smoke_run)
 
 
 def test_checkpoint_loads_into_a_policy_that_acts(smoke_run):

@@ -80,7 +80,7 @@ def default_config() -> config_dict.ConfigDict:
       w_deb=1e-3,  # rad/s, 1-sigma per axis, target angular velocity estimate
   ))
 
-  # How the policy sees the rate entries obs[0:18] (velocities, accelerations): "asinh"
+  # How the policy sees the rates, obs[0:18] (velocities, accelerations) and qdot: "asinh"
   # gives asinh(x / scale), linear within one scale of rest and logarithmic beyond, so a
   # residual of 1e-4 m/s is as visible as a tumble of 1e-2 (Brax's running normaliser,
   # cumulative over the run, would otherwise size them by the early, fast episodes);
@@ -91,6 +91,7 @@ def default_config() -> config_dict.ConfigDict:
       w_scale=1e-4,  # rad/s
       a_scale=5e-3,  # m/s^2 (v_scale over one 20 ms policy step)
       alpha_scale=5e-3,  # rad/s^2
+      qdot_scale=1e-4,  # rad/s, arm joint rates (obs[32:46])
   ))
 
   c.reward = config_dict.ConfigDict(dict(
@@ -139,6 +140,7 @@ def validate(c: config_dict.ConfigDict) -> None:
       ("observation.w_scale", c.observation.w_scale > 0),
       ("observation.a_scale", c.observation.a_scale > 0),
       ("observation.alpha_scale", c.observation.alpha_scale > 0),
+      ("observation.qdot_scale", c.observation.qdot_scale > 0),
       ("reward.sigma_v", c.reward.sigma_v > 0),
       ("reward.sigma_w", c.reward.sigma_w > 0),
   ]

@@ -12,8 +12,8 @@ Order and frames of the observation vector:
   [46:66] a_{t-1}          previous policy action (14 joint deltas, 6 wrench), unit range
 The base frame is the frame of an onboard sensor: the target estimate comes from the
 servicer's own tracking and the rates from its IMU, so both are expressed there.
-The rate entries [0:18] are encoded by cfg.observation (asinh(x / scale) by default,
-see config.py); decode_rates gives back the SI values.
+The rate entries [0:18] and qdot [32:46] are encoded by cfg.observation (asinh(x / scale)
+by default, see config.py); decode_rates gives back the SI values.
 """
 
 from typing import NamedTuple
@@ -21,7 +21,7 @@ from typing import NamedTuple
 from detumble_jax.arrays import free_body_velocity, quat_to_mat, xp_of
 
 OBS_SIZE = 66
-N_RATES = 18  # obs[0:18]: the encoded velocities and accelerations
+N_RATES = 18  # obs[0:18]: the base and target velocities and accelerations
 
 
 class Kinematics(NamedTuple):
@@ -55,41 +55,48 @@ def observation(kin: Kinematics, prev_base_twist, noise_unit, prev_action, cfg):
   accel = (twist - prev_base_twist) / policy_dt
   sigma = xp.asarray([cfg.noise.v_deb] * 3 + [cfg.noise.w_deb] * 3)
   noisy = xp.concatenate([kin.v_deb, kin.w_deb]) + sigma * noise_unit
-  rates = xp.concatenate([
+  raw = xp.concatenate([
       rt @ noisy[0:3], rt @ noisy[3:6],
       rt @ kin.v_base, rt @ kin.w_base,
       rt @ accel[0:3], rt @ accel[3:6],
+      kin.q, kin.qdot, prev_action,
   ])
-  return xp.concatenate([encode_rates(rates, cfg), kin.q, kin.qdot, prev_action])
+  return encode_rates(raw, cfg)
 
 
 def rate_scales(cfg, xp):
-  """Per-entry scale of obs[0:18]: (v, w) of the target, (v, w) of the base, (a, alpha).
+  """Per-entry scale of the 66 entries: the rates' scales, 1 where an entry is not a rate.
 
-  The target estimate is scaled by its noise where that is coarser than the scale: finer
-  than the noise there is nothing to resolve, and the noise then reads as about +-1.
+  Rates: (v, w) of the target, (v, w) of the base, (a, alpha) in obs[0:18], qdot in
+  obs[32:46]. The target estimate is scaled by its noise where that is coarser than the
+  scale: finer than the noise there is nothing to resolve, and the noise reads as about +-1.
   """
   o, n = cfg.observation, cfg.noise
   v_deb, w_deb = max(o.v_scale, n.v_deb), max(o.w_scale, n.w_deb)
   return xp.asarray([v_deb] * 3 + [w_deb] * 3 + [o.v_scale] * 3 + [o.w_scale] * 3
-                    + [o.a_scale] * 3 + [o.alpha_scale] * 3)
+                    + [o.a_scale] * 3 + [o.alpha_scale] * 3 + [1.0] * 14
+                    + [o.qdot_scale] * 14 + [1.0] * 20)
 
 
-def encode_rates(rates, cfg):
-  """The 18 SI rates as the policy sees them (cfg.observation.rate_encoding)."""
+def rate_mask(xp):
+  """True at the rate entries of the 66 (obs[0:18] and qdot, obs[32:46])."""
+  return xp.asarray([True] * N_RATES + [False] * 14 + [True] * 14 + [False] * 20)
+
+
+def encode_rates(raw, cfg):
+  """The 66-float observation with SI rates as the policy sees it (cfg.observation)."""
   if cfg.observation.rate_encoding == "linear":
-    return rates
-  xp = xp_of(rates)
-  return xp.arcsinh(rates / rate_scales(cfg, xp))
+    return raw
+  xp = xp_of(raw)
+  return xp.where(rate_mask(xp), xp.arcsinh(raw / rate_scales(cfg, xp)), raw)
 
 
 def decode_rates(obs, cfg):
-  """The observation with obs[0:18] back in SI units (m/s, rad/s, m/s^2, rad/s^2)."""
+  """The observation with its rates back in SI units (m/s, rad/s, m/s^2, rad/s^2)."""
   if cfg.observation.rate_encoding == "linear":
     return obs
   xp = xp_of(obs)
-  rates = xp.sinh(obs[..., :N_RATES]) * rate_scales(cfg, xp)
-  return xp.concatenate([rates, obs[..., N_RATES:]], axis=-1)
+  return xp.where(rate_mask(xp), xp.sinh(obs) * rate_scales(cfg, xp), obs)
 
 
 def sanitize(obs):

@@ -74,8 +74,7 @@ def random_observations(params, n, scale, seed=0):
 
 def encoded(obs, cfg):
   """Observations with SI rates as the env emits them (cfg.observation's encoding)."""
-  rates = observe.encode_rates(obs[:, :observe.N_RATES].astype(np.float64), cfg)
-  return np.concatenate([rates, obs[:, observe.N_RATES:]], axis=1).astype(np.float32)
+  return observe.encode_rates(obs.astype(np.float64), cfg).astype(np.float32)
 
 
 def test_rigid_block_of_the_momentum_map_is_the_composite_body(params):

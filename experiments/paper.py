@@ -7,8 +7,8 @@ then runs 5 epochs of 4 minibatches. In Brax's terms, with the paper's 4096 envs
   num_timesteps = 2000 x 98,304 = 196.6 M env steps; num_updates_per_batch = 5.
 What we run (faster on one H100, same minibatch size of 1024 x 24 samples):
   16384 envs, batch_size 1024 x 16 minibatches = one 24-step unroll per env per
-  iteration = 393,216 env steps; 200 iterations = 78.6 M env steps, 5 epochs each
-  (16,000 minibatch updates against the paper's 40,000). 260 iterations (102 M) were
+  iteration = 393,216 env steps; 180 iterations = 70.8 M env steps, 5 epochs each
+  (14,400 minibatch updates against the paper's 40,000). 260 iterations (102 M) were
   run twice on an H100: both runs' best evaluations came at or after the curriculum's end
   (70 %), the second's at 71.6 M, and the last 30 % did not improve on it. The paper's own mapping:
   `--set ppo.num_envs=4096 --set ppo.batch_size=1024 --set ppo.num_minibatches=4
@@ -30,7 +30,7 @@ from detumble_jax.config import default_config
 NUM_ENVS = 16384
 UNROLL = 24
 MINIBATCHES = 16
-ITERATIONS = 200
+ITERATIONS = 180
 
 
 def config() -> config_dict.ConfigDict:

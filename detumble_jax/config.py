@@ -80,7 +80,7 @@ def default_config() -> config_dict.ConfigDict:
       w_deb=1e-3,  # rad/s, 1-sigma per axis, target angular velocity estimate
   ))
 
-  # How the policy sees the rates, obs[0:18] (velocities, accelerations) and qdot: "asinh"
+  # How the policy sees the rates, obs[0:18] (velocities, accelerations): "asinh"
   # gives asinh(x / scale), linear within one scale of rest and logarithmic beyond, so a
   # residual of 1e-4 m/s is as visible as a tumble of 1e-2 (Brax's running normaliser,
   # cumulative over the run, would otherwise size them by the early, fast episodes);
@@ -91,7 +91,11 @@ def default_config() -> config_dict.ConfigDict:
       w_scale=1e-4,  # rad/s
       a_scale=5e-3,  # m/s^2 (v_scale over one 20 ms policy step)
       alpha_scale=5e-3,  # rad/s^2
-      qdot_scale=1e-4,  # rad/s, arm joint rates (obs[32:46])
+      # qdot (obs[32:46]) encoded too, with its own scale. Off in the shipped policy's run;
+      # its steady target turn on the arms (w_deb 4.9e-3 rad/s, a joint-delta bias that the
+      # normalised raw qdot hides) makes this the next run's candidate (not yet trained).
+      encode_qdot=False,
+      qdot_scale=1e-4,  # rad/s
   ))
 
   c.reward = config_dict.ConfigDict(dict(

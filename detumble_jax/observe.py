@@ -12,8 +12,8 @@ Order and frames of the observation vector:
   [46:66] a_{t-1}          previous policy action (14 joint deltas, 6 wrench), unit range
 The base frame is the frame of an onboard sensor: the target estimate comes from the
 servicer's own tracking and the rates from its IMU, so both are expressed there.
-The rate entries [0:18] and qdot [32:46] are encoded by cfg.observation (asinh(x / scale)
-by default, see config.py); decode_rates gives back the SI values.
+The rate entries [0:18] (and qdot [32:46] if encode_qdot) are encoded by cfg.observation
+(asinh(x / scale) by default, see config.py); decode_rates gives back the SI values.
 """
 
 from typing import NamedTuple
@@ -68,7 +68,7 @@ def rate_scales(cfg, xp):
   """Per-entry scale of the 66 entries: the rates' scales, 1 where an entry is not a rate.
 
   Rates: (v, w) of the target, (v, w) of the base, (a, alpha) in obs[0:18], qdot in
-  obs[32:46]. The target estimate is scaled by its noise where that is coarser than the
+  obs[32:46] (encoded only with cfg.observation.encode_qdot). The target estimate is scaled by its noise where that is coarser than the
   scale: finer than the noise there is nothing to resolve, and the noise reads as about +-1.
   """
   o, n = cfg.observation, cfg.noise
@@ -78,9 +78,10 @@ def rate_scales(cfg, xp):
                     + [o.qdot_scale] * 14 + [1.0] * 20)
 
 
-def rate_mask(xp):
-  """True at the rate entries of the 66 (obs[0:18] and qdot, obs[32:46])."""
-  return xp.asarray([True] * N_RATES + [False] * 14 + [True] * 14 + [False] * 20)
+def rate_mask(cfg, xp):
+  """True at the encoded entries of the 66: obs[0:18], and qdot (obs[32:46]) if encode_qdot."""
+  qdot = bool(cfg.observation.encode_qdot)
+  return xp.asarray([True] * N_RATES + [False] * 14 + [qdot] * 14 + [False] * 20)
 
 
 def encode_rates(raw, cfg):
@@ -88,7 +89,7 @@ def encode_rates(raw, cfg):
   if cfg.observation.rate_encoding == "linear":
     return raw
   xp = xp_of(raw)
-  return xp.where(rate_mask(xp), xp.arcsinh(raw / rate_scales(cfg, xp)), raw)
+  return xp.where(rate_mask(cfg, xp), xp.arcsinh(raw / rate_scales(cfg, xp)), raw)
 
 
 def decode_rates(obs, cfg):
@@ -96,7 +97,7 @@ def decode_rates(obs, cfg):
   if cfg.observation.rate_encoding == "linear":
     return obs
   xp = xp_of(obs)
-  return xp.where(rate_mask(xp), xp.sinh(obs) * rate_scales(cfg, xp), obs)
+  return xp.where(rate_mask(cfg, xp), xp.sinh(obs) * rate_scales(cfg, xp), obs)
 
 
 def sanitize(obs):

@@ -20,18 +20,22 @@ def raw_observation(seed=0):
 
 @pytest.mark.parametrize("xp", [np, jp], ids=["numpy", "jax"])
 def test_decode_inverts_encode(cfg, xp):
+  cfg.observation.encode_qdot = True
   raw = raw_observation()
   back = np.asarray(observe.decode_rates(observe.encode_rates(xp.asarray(raw), cfg), cfg))
   tol = 1e-12 if xp is np else 1e-5
   np.testing.assert_allclose(back, raw, rtol=tol, atol=1e-12 if xp is np else 1e-9)
 
 
-def test_only_rates_are_encoded(cfg):
+@pytest.mark.parametrize("encode_qdot", [False, True])
+def test_only_rates_are_encoded(cfg, encode_qdot):
+  cfg.observation.encode_qdot = encode_qdot
   raw = raw_observation(1)
   enc = observe.encode_rates(raw, cfg)
-  mask = observe.rate_mask(np)
-  assert mask.sum() == 18 + 14 and not mask[18:32].any() and mask[32:46].all()
-  np.testing.assert_array_equal(enc[~mask], raw[~mask])  # q and the previous action
+  mask = observe.rate_mask(cfg, np)
+  assert mask.sum() == 18 + 14 * encode_qdot and mask[:18].all() and not mask[18:32].any()
+  np.testing.assert_array_equal(enc[~mask], raw[~mask])  # q, the previous action (qdot)
+  assert np.all(enc[mask] != raw[mask])
   cfg.observation.rate_encoding = "linear"
   np.testing.assert_array_equal(observe.encode_rates(raw, cfg), raw)
 

@@ -14,10 +14,10 @@ from detumble_jax import compat
 from detumble_jax import config as config_lib
 from detumble_jax import control, initial, model as model_lib, observe, rewards
 from detumble_jax.arrays import free_joint_qvel
+from detumble_jax.metrics import RESIDUALS
 
 compat.ensure_device_put_replicated()  # for Brax's ppo.train on jax >= 0.10
 
-RESIDUALS = ("v_deb", "v_base", "w_deb", "w_base")
 METRIC_KEYS = (tuple(f"reward/{t}" for t in rewards.TERMS) + RESIDUALS
                + tuple(f"final/{r}" for r in RESIDUALS)
                + ("collisions", "unstable", "curriculum_level"))

@@ -15,12 +15,12 @@ import time
 import numpy as np
 
 from detumble_jax import eval as eval_lib, metrics, policy as policy_lib, replay
+from detumble_jax.metrics import RESIDUALS
 
-POLICIES = ("ppo", "baseline", "zero")
+POLICIES = policy_lib.KINDS
 CONDITIONS = ("nominal", "rates_x2", "rates_x3", "mass_15kg", "mass_60kg", "com_5cm",
               "noise_x3", "kappa_half", "thruster_x_50pct")
 COM_OFFSET = 0.05  # m, the com_5cm condition's CoM offset (random direction)
-RESIDUALS = ("v_deb", "v_base", "w_deb", "w_base")
 
 
 def condition_config(cfg, name):

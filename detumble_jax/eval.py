@@ -227,7 +227,20 @@ def collect(results):
 
 
 # --- outputs ------------------------------------------------------------------------------
-def _atomic(path, write):
+@contextlib.contextmanager
+def published(staging, out):
+  """Renames the staging directory to out when the block succeeds, removes it otherwise."""
+  done = False
+  try:
+    yield staging
+    os.replace(staging, out)
+    done = True
+  finally:
+    if not done:
+      shutil.rmtree(staging, ignore_errors=True)
+
+
+def atomic(path, write):
   """write(tmp) then os.replace(tmp, path): the file is complete or absent."""
   tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
   write(tmp)
@@ -239,7 +252,7 @@ def _npz(path, arrays):
   def write(tmp):
     with open(tmp, "wb") as f:
       np.savez(f, **arrays)
-  _atomic(path, write)
+  atomic(path, write)
 
 
 def _finite_or_none(x):
@@ -259,19 +272,19 @@ def _finite_or_none(x):
   return x
 
 
-def _json(path, obj):
+def write_json(path, obj):
   """Strict JSON (no NaN), atomically."""
   text = json.dumps(_finite_or_none(obj), indent=2, allow_nan=False) + "\n"
-  _atomic(path, lambda tmp: tmp.write_text(text))
+  atomic(path, lambda tmp: tmp.write_text(text))
 
 
 def figures(ep, out):
   """fig2_velocities.png and fig3_wrench.png of the qualitative episode; names written."""
   from detumble_jax import plots  # pylint: disable=import-outside-toplevel
   t = ep["time"]
-  _atomic(out / "fig2_velocities.png", lambda tmp: plots.velocity_figure(
+  atomic(out / "fig2_velocities.png", lambda tmp: plots.velocity_figure(
       t, ep["v_deb"], ep["w_deb"], ep["v_base"], ep["w_base"], tmp))
-  _atomic(out / "fig3_wrench.png", lambda tmp: plots.wrench_figure(t, ep["wrench"], tmp))
+  atomic(out / "fig3_wrench.png", lambda tmp: plots.wrench_figure(t, ep["wrench"], tmp))
   return ["fig2_velocities.png", "fig3_wrench.png"]
 
 
@@ -457,7 +470,7 @@ def evaluate(args, s):
       "episodes_wall_s": episodes_wall,
   }
   res["wall_s"] = time.time() - t0
-  _json(stage / "eval.json", res)
+  write_json(stage / "eval.json", res)
   return res
 
 
@@ -472,14 +485,8 @@ def main(argv=None) -> int:
   except (ValueError, OSError) as e:  # the project's input errors are ValueErrors
     print(f"error: {e}", file=sys.stderr)
     return EXIT_BAD_INPUT
-  done = False
-  try:
+  with published(s["staging"], s["out"]):
     res = evaluate(args, s)
-    os.replace(s["staging"], s["out"])
-    done = True
-  finally:
-    if not done:
-      shutil.rmtree(s["staging"], ignore_errors=True)
   print("\n".join(report_lines(res)))
   print(f"results: {s['out']}")
   return 0

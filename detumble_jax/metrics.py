@@ -14,7 +14,7 @@ PAPER = {"v_deb": (1.7e-3, 0.7e-3), "v_base": (1.6e-3, 0.6e-3),
 
 
 def paper_ratio(finals) -> float:
-  """Mean over the four residuals of final / the paper's mean: 1 matches the paper, lower beats it."""
+  """Mean over the four residuals of final / the paper's mean (1: the paper's; lower beats it)."""
   return float(np.mean([finals[k] / PAPER[k][0] for k in RESIDUALS]))
 
 

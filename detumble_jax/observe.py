@@ -68,8 +68,9 @@ def rate_scales(cfg, xp):
   """Per-entry scale of the 66 entries: the rates' scales, 1 where an entry is not a rate.
 
   Rates: (v, w) of the target, (v, w) of the base, (a, alpha) in obs[0:18], qdot in
-  obs[32:46] (encoded only with cfg.observation.encode_qdot). The target estimate is scaled by its noise where that is coarser than the
-  scale: finer than the noise there is nothing to resolve, and the noise reads as about +-1.
+  obs[32:46] (encoded only with cfg.observation.encode_qdot). The target estimate is scaled
+  by its noise where that is coarser than the scale: finer than the noise there is nothing
+  to resolve, and the noise reads as about +-1.
   """
   o, n = cfg.observation, cfg.noise
   v_deb, w_deb = max(o.v_scale, n.v_deb), max(o.w_scale, n.w_deb)

@@ -7,8 +7,6 @@ not told) or the drawn target; episode i uses default_rng([seed, i]) for every p
 """
 
 import copy
-import os
-import shutil
 import sys
 import time
 
@@ -93,8 +91,7 @@ def main(args) -> int:
   mlp = policy_lib.load_policy(ckpt)
   out, staging = eval_lib.prepare_out(args.out, "robustness")
   t0 = time.time()
-  done = False
-  try:
+  with eval_lib.published(staging, out):
     results = {}
     for name in CONDITIONS:
       results[name] = {kind: run_condition(cfg, name, kind, mlp if kind == "ppo" else None,
@@ -103,17 +100,11 @@ def main(args) -> int:
     summary = {"episodes_per_run": args.episodes, "seed": args.seed, "checkpoint": str(ckpt),
                "checkpoint_step": mlp.step, "conditions": list(CONDITIONS),
                "policies": list(POLICIES), "results": results, "wall_s": time.time() - t0}
-    eval_lib._json(staging / "robustness.json", summary)  # pylint: disable=protected-access
+    eval_lib.write_json(staging / "robustness.json", summary)
     try:
-      eval_lib._atomic(staging / "robustness.png",  # pylint: disable=protected-access
-                       lambda tmp: figure(results, tmp))
+      eval_lib.atomic(staging / "robustness.png", lambda tmp: figure(results, tmp))
     except (ImportError, OSError, ValueError) as e:
       print(f"warning: figure not written: {e}", file=sys.stderr)
-    os.replace(staging, out)
-    done = True
-  finally:
-    if not done:
-      shutil.rmtree(staging, ignore_errors=True)
   print("\n".join(table_lines(results)))
   print(f"results: {out} ({time.time() - t0:.0f} s)")
   return 0

@@ -10,9 +10,9 @@ What we run (faster on one H100, same minibatch size of 1024 x 24 samples):
   iteration = 393,216 env steps; 260 iterations = 102 M env steps, 5 epochs each
   (20,800 minibatch updates against the paper's 40,000). Both H100 runs' best
   evaluations came at or after the curriculum's end (70 %), the second's at 71.6 M, and
-  its last 30 % did not improve on it: 180 iterations (70.8 M) may do, not yet tried. The paper's own mapping:
-  `--set ppo.num_envs=4096 --set ppo.batch_size=1024 --set ppo.num_minibatches=4
-  --set ppo.num_timesteps=196608000`.
+  its last 30 % did not improve on it: 180 iterations (70.8 M) may do, not yet tried.
+  The paper's own mapping: `--set ppo.num_envs=4096 --set ppo.batch_size=1024
+  --set ppo.num_minibatches=4 --set ppo.num_timesteps=196608000`.
 
 Tuned where the paper is silent (first H100 run, 2026-12-14: lr 3e-4 fixed gave
 KL 0.044 per update and a drifting deterministic policy): rsl_rl's adaptive-KL

@@ -35,6 +35,13 @@ def default_config() -> config_dict.ConfigDict:
   c.solver = config_dict.ConfigDict(dict(
       iterations=4,  # Newton iterations (max; MJX stops early when all converge)
       ls_iterations=8,  # line-search iterations per Newton iteration (max)
+      # MJX broad phase: per geom-type group of contact pairs, run the narrow phase only on
+      # the k pairs whose bounding spheres are nearest (-1: all 51 pairs). Along replayed
+      # episodes at most 3 capsule-box pairs had overlapping spheres (the only pairs that can
+      # touch); with the target pushed into the base, 6. k = 8 keeps every pair that can
+      # touch in both (metric broadphase_overflow counts any it would drop) and runs the
+      # capsule-box narrow phase on 8 of 22 pairs. C MuJoCo ignores it and tests all.
+      max_geom_pairs=8,
   ))
 
   c.platform = config_dict.ConfigDict(dict(
@@ -122,6 +129,7 @@ def validate(c: config_dict.ConfigDict) -> None:
       ("timing.episode_steps", c.timing.episode_steps >= 1),
       ("solver.iterations", c.solver.iterations >= 1),
       ("solver.ls_iterations", c.solver.ls_iterations >= 1),
+      ("solver.max_geom_pairs", c.solver.max_geom_pairs == -1 or c.solver.max_geom_pairs >= 1),
       ("platform.f_max", c.platform.f_max > 0),
       ("platform.tau_max", c.platform.tau_max > 0),
       ("platform.wrench_efficiency", len(c.platform.wrench_efficiency) == 6

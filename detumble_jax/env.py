@@ -20,7 +20,7 @@ compat.ensure_device_put_replicated()  # for Brax's ppo.train on jax >= 0.10
 
 METRIC_KEYS = (tuple(f"reward/{t}" for t in rewards.TERMS) + RESIDUALS
                + tuple(f"final/{r}" for r in RESIDUALS)
-               + ("collisions", "unstable", "curriculum_level"))
+               + ("collisions", "broadphase_overflow", "unstable", "curriculum_level"))
 
 
 def frozen(cfg) -> config_dict.FrozenConfigDict:
@@ -48,6 +48,7 @@ class DetumbleEnv(Env):
     self._nominal_ipos = np.array(self._mj_model.body_ipos[self._idx.target_body])
     self._base_com = model_lib.base_com(self._mj_model)
     self._pair_table = self._pair_lookup()
+    self._broadphase_groups = model_lib.broadphase_groups(self._mj_model)
 
   # --- Brax Env interface -------------------------------------------------------------
   @property
@@ -135,7 +136,7 @@ class DetumbleEnv(Env):
     info = {**info, "rng": rng, "progress": progress, "t": t, "prev_action": a,
             "unit_wrench": unit_wrench, "base_twist": jp.concatenate([kin.v_base, kin.w_base])}
     # merged, so keys a wrapper added at reset (Brax's eval 'reward') keep the structure
-    metrics = {**state.metrics, **self._metrics(terms, kin, n_collisions, bad, t, progress)}
+    metrics = {**state.metrics, **self._metrics(terms, kin, n_collisions, bad, t, progress, data)}
     return state.replace(pipeline_state=data, obs=obs, reward=reward,
                          done=bad.astype(jp.float32), metrics=metrics, info=info)
 
@@ -171,6 +172,13 @@ class DetumbleEnv(Env):
     closest = jax.ops.segment_min(contact.dist, pair, num_segments=npair)
     return jp.sum(closest < 0.0).astype(jp.float32)
 
+  def broadphase_overflow(self, data: mjx.Data) -> jax.Array:
+    """Pairs that may touch but fell outside MJX's broad phase (solver.max_geom_pairs)."""
+    gaps = model_lib.sphere_gaps(data.geom_xpos, self._idx.pair_geoms,
+                                 jp.asarray(self._mj_model.geom_rbound), jp)
+    return jp.asarray(model_lib.broadphase_overflow(
+        gaps, self._broadphase_groups, self._cfg.solver.max_geom_pairs, jp), jp.float32)
+
   def _pair_lookup(self):
     """Table from a sorted geom-id pair to its contact pair index."""
     ng = self._mj_model.ngeom
@@ -184,7 +192,7 @@ class DetumbleEnv(Env):
     return observe.read_kinematics(data.qpos, data.qvel, self._idx, jp.asarray(self._base_com),
                                    jp.asarray(self._nominal_ipos) + target_com)
 
-  def _metrics(self, terms, kin, n_collisions, bad, t, progress):
+  def _metrics(self, terms, kin, n_collisions, bad, t, progress, data):
     """Metrics under the keys fixed at reset (METRIC_KEYS); non-finite values read 0."""
     clean = lambda x: jp.where(jp.isfinite(x), x, 0.0)
     res = {"v_deb": jp.linalg.norm(kin.v_deb), "v_base": jp.linalg.norm(kin.v_base),
@@ -194,6 +202,7 @@ class DetumbleEnv(Env):
     metrics.update({k: clean(v) for k, v in res.items()})
     metrics.update({f"final/{k}": clean(v) * last for k, v in res.items()})
     metrics["collisions"] = n_collisions
+    metrics["broadphase_overflow"] = self.broadphase_overflow(data)
     metrics["unstable"] = bad.astype(jp.float32)
     metrics["curriculum_level"] = jp.asarray(initial.curriculum_level(progress, self._cfg),
                                              jp.float32)

@@ -89,16 +89,42 @@ def to_json(cfg: config_dict.ConfigDict) -> str:
   return json.dumps(json.loads(cfg.to_json()), indent=2, sort_keys=True)
 
 
+# Env keys whose default changed behaviour when they were added: a config saved before a
+# key existed gets the value that reproduces what it ran with, not today's default.
+LEGACY_VALUES = {
+    "observation.rate_encoding": "linear",  # Table I's raw rates
+    "solver.max_geom_pairs": -1,  # every contact pair through the narrow phase
+}
+
+
 def from_dict(d: dict) -> config_dict.ConfigDict:
   """A config rebuilt from its JSON form; env keys added since it was saved get defaults."""
   cfg = config_dict.ConfigDict(d)
   if isinstance(d.get("env"), dict):
     env = config_lib.default_config()
-    if "observation" not in d["env"]:  # saved before the rate encoding existed: Table I's raw rates
-      env.observation.rate_encoding = "linear"
+    for dotted, old in LEGACY_VALUES.items():
+      if not _has(d["env"], dotted):
+        _set(env, dotted, old)
     _merge(env, d["env"])
     cfg.env = env
   return cfg
+
+
+def _has(saved: dict, dotted: str) -> bool:
+  """Whether a saved (JSON) dict holds a dotted key."""
+  for part in dotted.split("."):
+    if not isinstance(saved, dict) or part not in saved:
+      return False
+    saved = saved[part]
+  return True
+
+
+def _set(node: config_dict.ConfigDict, dotted: str, value) -> None:
+  """Sets a dotted key of a config."""
+  *path, last = dotted.split(".")
+  for part in path:
+    node = node[part]
+  node[last] = value
 
 
 def _merge(node: config_dict.ConfigDict, saved: dict) -> None:

@@ -53,6 +53,8 @@ def load_model(cfg) -> mujoco.MjModel:
   try:
     spec = mujoco.MjSpec.from_file(str(path))
     spec.body("target").simple = 0
+    if cfg.solver.max_geom_pairs >= 1:  # read by MJX's collision driver only
+      spec.add_numeric(name="max_geom_pairs", data=[cfg.solver.max_geom_pairs])
     model = spec.compile()
   except ValueError as e:
     raise SceneError(f"scene {path} does not compile: {e}") from e
@@ -121,6 +123,28 @@ def nominal_target_inertia(model: mujoco.MjModel) -> np.ndarray:
 def base_com(model: mujoco.MjModel) -> np.ndarray:
   """The base's CoM in its body frame (m)."""
   return np.array(model.body_ipos[model.body("base").id])
+
+
+def broadphase_groups(model: mujoco.MjModel) -> list:
+  """Pair indices grouped as MJX's collision driver groups them: by geom types and condim."""
+  groups = {}
+  for i, (g1, g2) in enumerate(zip(model.pair_geom1, model.pair_geom2)):
+    key = (*sorted((int(model.geom_type[g1]), int(model.geom_type[g2]))), int(model.pair_dim[i]))
+    groups.setdefault(key, []).append(i)
+  return [np.asarray(groups[k]) for k in sorted(groups)]
+
+
+def sphere_gaps(xpos, pair_geoms, rbound, xp=np):
+  """Per pair, centre distance minus the bounding radii (m): < 0 where the pair may touch."""
+  a, b = pair_geoms[:, 0], pair_geoms[:, 1]
+  return xp.linalg.norm(xpos[a] - xpos[b], axis=-1) - rbound[a] - rbound[b]
+
+
+def broadphase_overflow(gaps, groups, k, xp=np):
+  """Pairs that may touch beyond the k per group that MJX's broad phase keeps (0: exact)."""
+  if k < 1:
+    return xp.zeros(())
+  return sum(xp.maximum(xp.sum(gaps[g] < 0) - k, 0) for g in groups)
 
 
 def colliding_pairs_cpu(model: mujoco.MjModel, data: mujoco.MjData) -> int:

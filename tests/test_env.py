@@ -190,5 +190,6 @@ def test_collisions_are_counted(env, step):
   inside = qpos.at[tx].set(base_face + target_half - 0.02)  # 2 cm into the base
   s2 = step(s.replace(pipeline_state=s.pipeline_state.replace(qpos=inside)), jp.zeros(20))
   assert float(s2.metrics["collisions"]) >= 1.0
+  assert float(s2.metrics["broadphase_overflow"]) == 0.0  # the broad phase kept the pair
   assert float(s2.metrics["reward/collision"]) == pytest.approx(
       env.config.reward.w_collision * float(s2.metrics["collisions"]))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from detumble_jax import checkpoints, config as config_lib, env as env_lib, experiment
-from detumble_jax import initial, observe, replay, rewards
+from detumble_jax import initial, model as model_lib, observe, replay, rewards
 from detumble_jax.policy import ZeroPolicy
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -216,3 +216,34 @@ def test_replay_path_needs_no_jax():
                        timeout=120, check=False)
   assert out.returncode == 0, out.stderr
   assert out.stdout.strip().splitlines()[-1] == "5"
+
+
+def test_broadphase_keeps_every_pair_that_can_touch(rp_paper):
+  """Along a random-action episode no geom-type group has more pairs within bounding-sphere
+  reach than MJX's broad phase keeps (solver.max_geom_pairs): culling drops no contact."""
+  rp = rp_paper
+  k = rp.cfg.solver.max_geom_pairs
+  assert k >= 1
+  draw = rp.draw(np.random.default_rng(3).random(initial.N_UNIFORMS))
+  ep = replay.run_episode(rp, draw, replay.open_loop(random_actions(5, 150)),
+                          np.zeros((151, 6)), steps=150)
+  m, d = rp.model, mujoco.MjData(rp.model)
+  groups = model_lib.broadphase_groups(m)
+  most = 0
+  for qpos in ep["qpos"]:
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(m, d)
+    gaps = model_lib.sphere_gaps(d.geom_xpos, rp.idx.pair_geoms, m.geom_rbound)
+    most = max(most, max(int(np.sum(gaps[g] < 0)) for g in groups))
+    assert model_lib.broadphase_overflow(gaps, groups, k) == 0
+  assert 1 <= most <= k  # some pairs are within reach (the arms' roots by the base)
+
+
+def test_broadphase_overflow_arithmetic():
+  """Groups {0,1,2} and {3,4}; gaps < 0 at 0, 1, 2 and 4: with k = 2 one pair overflows."""
+  gaps = np.array([-0.1, -0.2, -0.01, 0.3, -0.05])
+  groups = [np.array([0, 1, 2]), np.array([3, 4])]
+  assert model_lib.broadphase_overflow(gaps, groups, 2) == 1
+  assert model_lib.broadphase_overflow(gaps, groups, 1) == 2 + 0
+  assert model_lib.broadphase_overflow(gaps, groups, 3) == 0
+  assert model_lib.broadphase_overflow(gaps, groups, -1) == 0  # -1: no culling

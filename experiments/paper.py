@@ -20,9 +20,8 @@ learning rate (1e-3 start, desired KL 0.01), init_noise_std 0.5 (at 1.0 the arms
 random joint deltas shake the grasped target at ~0.3 m/s), entropy 1e-3.
 Second H100 run (102 M steps, asinh-encoded body rates, linear qdot): best evaluation
 v_deb 1.2e-3, v_base 1.5e-3, w_deb 4.9e-3, w_base 4.9e-4: the target turned steadily on the
-arms (a joint-delta bias the normalised qdot hid). This second run was shipped first
-(checkpoints/paper at commit 354659f). Third run: qdot asinh-encoded as well
-(env.observation.encode_qdot=True) and the MJX broad phase culled to 8 pairs per group.
+arms (a joint-delta bias the normalised qdot hid): env.observation.encode_qdot=True is the
+next run's candidate. This second run is the shipped policy (checkpoints/paper, its best/).
 """
 
 from ml_collections import config_dict
@@ -41,9 +40,6 @@ def config() -> config_dict.ConfigDict:
   c.name = "paper"
   c.env = default_config()
   c.env.curriculum.fixed_level = -1.0  # the curriculum of section III-A
-  # joint rates asinh-encoded too: at rest the arms' qdot is ~1e-4 rad/s, which the
-  # run-long observation normaliser (std set by the fast early episodes) hid in run 2
-  c.env.observation.encode_qdot = True
   c.network = config_dict.ConfigDict(dict(
       policy_hidden=(256, 256, 256), value_hidden=(256, 256, 256), activation="tanh",
       init_noise_std=0.5))

@@ -18,6 +18,11 @@ PAPER_REWARD_WEIGHTS = dict(
 )
 
 RATE_ENCODINGS = ("asinh", "linear")
+# Along replayed episodes at most 3 capsule-box pairs had overlapping bounding spheres (the
+# only pairs that can touch); with the target pushed into the base, 6. k = 8 keeps every
+# pair that can touch in both (metric broadphase_overflow counts any it would drop) and runs
+# the capsule-box narrow phase on 8 of 22 pairs: --set env.solver.max_geom_pairs=8.
+BROADPHASE_PAIRS = 8
 
 
 def default_config() -> config_dict.ConfigDict:
@@ -36,12 +41,10 @@ def default_config() -> config_dict.ConfigDict:
       iterations=4,  # Newton iterations (max; MJX stops early when all converge)
       ls_iterations=8,  # line-search iterations per Newton iteration (max)
       # MJX broad phase: per geom-type group of contact pairs, run the narrow phase only on
-      # the k pairs whose bounding spheres are nearest (-1: all 51 pairs). Along replayed
-      # episodes at most 3 capsule-box pairs had overlapping spheres (the only pairs that can
-      # touch); with the target pushed into the base, 6. k = 8 keeps every pair that can
-      # touch in both (metric broadphase_overflow counts any it would drop) and runs the
-      # capsule-box narrow phase on 8 of 22 pairs. C MuJoCo ignores it and tests all.
-      max_geom_pairs=8,
+      # the k pairs whose bounding spheres are nearest (-1: all 51 pairs). C MuJoCo ignores
+      # it and tests every pair. BROADPHASE_PAIRS is the k checked to drop no contact; -1
+      # stays the default until a GPU run has measured it (the shipped policy used -1).
+      max_geom_pairs=-1,
   ))
 
   c.platform = config_dict.ConfigDict(dict(

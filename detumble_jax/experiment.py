@@ -93,7 +93,6 @@ def to_json(cfg: config_dict.ConfigDict) -> str:
 # key existed gets the value that reproduces what it ran with, not today's default.
 LEGACY_VALUES = {
     "observation.rate_encoding": "linear",  # Table I's raw rates
-    "solver.max_geom_pairs": -1,  # every contact pair through the narrow phase
 }
 
 

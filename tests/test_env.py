@@ -7,7 +7,7 @@ from mujoco import mjx
 import numpy as np
 import pytest
 
-from detumble_jax import control, initial
+from detumble_jax import config as config_lib, control, initial, model as model_lib
 from detumble_jax.env import METRIC_KEYS
 
 N_ENVS = 8  # the batch test_baseline steps too: one compile of vmap(step) serves both
@@ -190,6 +190,12 @@ def test_collisions_are_counted(env, step):
   inside = qpos.at[tx].set(base_face + target_half - 0.02)  # 2 cm into the base
   s2 = step(s.replace(pipeline_state=s.pipeline_state.replace(qpos=inside)), jp.zeros(20))
   assert float(s2.metrics["collisions"]) >= 1.0
-  assert float(s2.metrics["broadphase_overflow"]) == 0.0  # the broad phase kept the pair
+  # 6 capsule-box pairs are within bounding-sphere reach here: k = 8 keeps them, k = 1 not
+  m, idx = env.mj_model, env.index
+  gaps = model_lib.sphere_gaps(np.asarray(s2.pipeline_state.geom_xpos), idx.pair_geoms, m.geom_rbound)
+  groups = model_lib.broadphase_groups(m)
+  overflow = lambda k: model_lib.broadphase_overflow(gaps, groups, k)
+  assert float(s2.metrics["broadphase_overflow"]) == overflow(env.config.solver.max_geom_pairs)
+  assert overflow(config_lib.BROADPHASE_PAIRS) == 0 and overflow(1) > 0
   assert float(s2.metrics["reward/collision"]) == pytest.approx(
       env.config.reward.w_collision * float(s2.metrics["collisions"]))

@@ -220,10 +220,8 @@ def test_replay_path_needs_no_jax():
 
 def test_broadphase_keeps_every_pair_that_can_touch(rp_paper):
   """Along a random-action episode no geom-type group has more pairs within bounding-sphere
-  reach than MJX's broad phase keeps (solver.max_geom_pairs): culling drops no contact."""
-  rp = rp_paper
-  k = rp.cfg.solver.max_geom_pairs
-  assert k >= 1
+  reach than MJX's broad phase keeps at config.BROADPHASE_PAIRS: culling drops no contact."""
+  rp, k = rp_paper, config_lib.BROADPHASE_PAIRS
   draw = rp.draw(np.random.default_rng(3).random(initial.N_UNIFORMS))
   ep = replay.run_episode(rp, draw, replay.open_loop(random_actions(5, 150)),
                           np.zeros((151, 6)), steps=150)

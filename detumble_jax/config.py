@@ -161,10 +161,10 @@ def validate(c: config_dict.ConfigDict) -> None:
   ]
   for name, ok in checks:
     if not ok:
-      raise ValueError(f"config value out of range: {name} = {_get(c, name)!r}")
+      raise ValueError(f"config value out of range: {name} = {lookup(c, name)!r}")
 
 
-def _get(c: config_dict.ConfigDict, dotted: str):
+def lookup(c: config_dict.ConfigDict, dotted: str):
   """Returns the value at a dotted path."""
   for part in dotted.split("."):
     c = c[part]

@@ -103,7 +103,8 @@ def from_dict(d: dict) -> config_dict.ConfigDict:
     env = config_lib.default_config()
     for dotted, old in LEGACY_VALUES.items():
       if not _has(d["env"], dotted):
-        _set(env, dotted, old)
+        group, leaf = dotted.rsplit(".", 1)
+        config_lib.lookup(env, group)[leaf] = old
     _merge(env, d["env"])
     cfg.env = env
   return cfg
@@ -116,14 +117,6 @@ def _has(saved: dict, dotted: str) -> bool:
       return False
     saved = saved[part]
   return True
-
-
-def _set(node: config_dict.ConfigDict, dotted: str, value) -> None:
-  """Sets a dotted key of a config."""
-  *path, last = dotted.split(".")
-  for part in path:
-    node = node[part]
-  node[last] = value
 
 
 def _merge(node: config_dict.ConfigDict, saved: dict) -> None:

@@ -93,6 +93,8 @@ def to_json(cfg: config_dict.ConfigDict) -> str:
 # key existed gets the value that reproduces what it ran with, not today's default.
 LEGACY_VALUES = {
     "observation.rate_encoding": "linear",  # Table I's raw rates
+    "observation.encode_qdot": False,
+    "solver.max_geom_pairs": -1,  # every pair
 }
 
 

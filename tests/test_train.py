@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from detumble_jax import checkpoints, experiment, metrics, train
+from detumble_jax import config as config_lib
 
 
 def rows(run_dir):
@@ -121,10 +122,14 @@ def test_config_saved_before_a_key_existed_replays_as_it_ran():
   """A saved env without the keys added later gets their old behaviour, not today's default."""
   saved = json.loads(experiment.to_json(experiment.load("paper")))
   del saved["env"]["observation"]
-  saved["env"]["solver"]["max_geom_pairs"] = 8
+  saved["env"]["solver"]["max_geom_pairs"] = 2
   cfg = experiment.from_dict(saved)
   assert cfg.env.observation.rate_encoding == "linear"
-  assert cfg.env.solver.max_geom_pairs == 8  # saved values win over defaults
+  assert not cfg.env.observation.encode_qdot
+  assert cfg.env.solver.max_geom_pairs == 2  # saved values win over defaults
   assert cfg.env.solver.iterations == saved["env"]["solver"]["iterations"]
+  del saved["env"]["solver"]["max_geom_pairs"]
+  assert experiment.from_dict(saved).env.solver.max_geom_pairs == -1  # every pair, as it ran
   today = experiment.from_dict(json.loads(experiment.to_json(experiment.load("paper"))))
-  assert today.env.observation.rate_encoding == "asinh"
+  assert today.env.observation.rate_encoding == "asinh" and today.env.observation.encode_qdot
+  assert today.env.solver.max_geom_pairs == config_lib.BROADPHASE_PAIRS

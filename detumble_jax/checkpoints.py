@@ -67,6 +67,19 @@ def save(mngr: ocp.CheckpointManager, step: int, params, meta: dict) -> None:
 
 def latest(run_dir):
   """(step, params tree, meta) of the newest complete checkpoint of a run directory."""
+  step, restored = _restore_latest(run_dir, params=ocp.args.StandardRestore(),
+                                   meta=ocp.args.JsonRestore())
+  return step, _to_numpy(dict(restored["params"])), dict(restored["meta"])
+
+
+def latest_meta(run_dir) -> dict:
+  """The progress metadata of the newest complete checkpoint, without reading its arrays."""
+  _, restored = _restore_latest(run_dir, meta=ocp.args.JsonRestore())
+  return dict(restored["meta"])
+
+
+def _restore_latest(run_dir, **items):
+  """(step, restored items) of the newest complete checkpoint; CheckpointError if none."""
   run_dir = pathlib.Path(run_dir)
   if not (run_dir / CKPT_DIR).is_dir():
     raise CheckpointError(f"no checkpoints in {run_dir}")
@@ -75,12 +88,10 @@ def latest(run_dir):
   if step is None:
     raise CheckpointError(f"no complete checkpoint in {run_dir / CKPT_DIR}")
   try:
-    restored = mngr.restore(step, args=ocp.args.Composite(
-        params=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+    return step, mngr.restore(step, args=ocp.args.Composite(**items))
   except Exception as e:  # orbax raises many types for damaged files
     raise CheckpointError(f"checkpoint {run_dir / CKPT_DIR / str(step)} is unreadable: "
                           f"{type(e).__name__}") from e
-  return step, _to_numpy(dict(restored["params"])), dict(restored["meta"])
 
 
 def read_config(run_dir) -> dict:

@@ -146,7 +146,7 @@ def best_score(run_dir) -> float:
   """The paper ratio of the run's best/ checkpoint so far (inf when it has none)."""
   from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
   try:
-    _, _, meta = checkpoints.latest(pathlib.Path(run_dir) / checkpoints.BEST_DIR)
+    meta = checkpoints.latest_meta(pathlib.Path(run_dir) / checkpoints.BEST_DIR)
   except checkpoints.CheckpointError:
     return math.inf
   return float(meta.get("paper_ratio", math.inf))

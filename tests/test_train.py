@@ -52,6 +52,8 @@ def test_best_checkpoint_is_the_best_evaluated_one(smoke_run):
   best_step = min(scored, key=scored.get)
   step, _, meta = checkpoints.latest(smoke_run / checkpoints.BEST_DIR)
   assert step == best_step and meta["paper_ratio"] == pytest.approx(scored[best_step])
+  assert checkpoints.latest_meta(smoke_run / checkpoints.BEST_DIR) == meta
+  assert train.best_score(smoke_run) == pytest.approx(scored[best_step])
   assert checkpoints.read_config(smoke_run / checkpoints.BEST_DIR) == checkpoints.read_config(smoke_run)
 
 

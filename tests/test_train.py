@@ -133,5 +133,7 @@ def test_config_saved_before_a_key_existed_replays_as_it_ran():
   del saved["env"]["solver"]["max_geom_pairs"]
   assert experiment.from_dict(saved).env.solver.max_geom_pairs == -1  # every pair, as it ran
   today = experiment.from_dict(json.loads(experiment.to_json(experiment.load("paper"))))
-  assert today.env.observation.rate_encoding == "asinh" and today.env.observation.encode_qdot
-  assert today.env.solver.max_geom_pairs == config_lib.BROADPHASE_PAIRS
+  defaults = config_lib.default_config()
+  for dotted in experiment.LEGACY_VALUES:  # a config saved today replays with today's values
+    group, leaf = dotted.rsplit(".", 1)
+    assert config_lib.lookup(today.env, group)[leaf] == config_lib.lookup(defaults, group)[leaf]

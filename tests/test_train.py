@@ -9,8 +9,7 @@ from jax import numpy as jp
 import numpy as np
 import pytest
 
-from detumble_jax import checkpoints, experiment, metrics, train
-from detumble_jax import config as config_lib
+from detumble_jax import checkpoints, config as config_lib, experiment, metrics, train
 
 
 def rows(run_dir):
@@ -135,5 +134,4 @@ def test_config_saved_before_a_key_existed_replays_as_it_ran():
   today = experiment.from_dict(json.loads(experiment.to_json(experiment.load("paper"))))
   defaults = config_lib.default_config()
   for dotted in experiment.LEGACY_VALUES:  # a config saved today replays with today's values
-    group, leaf = dotted.rsplit(".", 1)
-    assert config_lib.lookup(today.env, group)[leaf] == config_lib.lookup(defaults, group)[leaf]
+    assert config_lib.lookup(today.env, dotted) == config_lib.lookup(defaults, dotted)

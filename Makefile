@@ -3,6 +3,7 @@
 #   make train NO_INSTALL=1 PY=python3
 VENV ?= .venv
 PY ?= $(VENV)/bin/python
+EXP ?= paper
 ARGS ?=
 INSTALL := $(if $(NO_INSTALL),,install)
 
@@ -20,7 +21,7 @@ test: $(INSTALL)
 	JAX_PLATFORMS=cpu $(PY) -m pytest -q --durations=15 tests
 
 train: $(INSTALL)
-	$(PY) -m detumble_jax.train --exp paper $(ARGS)
+	$(PY) -m detumble_jax.train --exp $(EXP) $(ARGS)
 
 eval: $(INSTALL)
 	$(PY) -m detumble_jax.eval $(ARGS)

@@ -135,3 +135,23 @@ def test_config_saved_before_a_key_existed_replays_as_it_ran():
   defaults = config_lib.default_config()
   for dotted in experiment.LEGACY_VALUES:  # a config saved today replays with today's values
     assert config_lib.lookup(today.env, dotted) == config_lib.lookup(defaults, dotted)
+
+
+@pytest.mark.parametrize("name", experiment.available())
+def test_every_experiment_loads_validates_and_round_trips(name):
+  cfg = experiment.load(name)
+  experiment.validate(cfg)
+  assert cfg.name == name
+  assert experiment.to_json(experiment.from_dict(json.loads(experiment.to_json(cfg)))) == experiment.to_json(cfg)
+
+
+def test_paper_next_changes_only_its_three_candidate_values():
+  """The candidate differs from paper in qdot encoding, the broad phase and the budget alone."""
+  paper, nxt = (json.loads(experiment.to_json(experiment.load(n))) for n in ("paper", "paper_next"))
+  assert nxt["env"]["observation"]["encode_qdot"] and not paper["env"]["observation"]["encode_qdot"]
+  assert nxt["env"]["solver"]["max_geom_pairs"] == config_lib.BROADPHASE_PAIRS
+  assert nxt["ppo"]["num_timesteps"] == 180 * 16384 * 24
+  for d in (paper, nxt):
+    del d["name"], d["env"]["observation"]["encode_qdot"], d["env"]["solver"]["max_geom_pairs"]
+    del d["ppo"]["num_timesteps"]
+  assert nxt == paper

@@ -4,8 +4,8 @@
   the target turning steadily on the arms (w_deb 4.9e-3 rad/s), a joint-delta bias too small
   for the observation normaliser to show; qdot asinh-encoded like the body rates.
 - env.solver.max_geom_pairs = BROADPHASE_PAIRS (8): MJX's broad phase, checked to drop no
-  contact along replayed episodes (tests/test_replay.py); 536,000 policy steps/s at 16384
-  envs on one H200 against 393,000 with every pair on one H100 (not yet the same card).
+  contact along replayed episodes (tests/test_replay.py); its speed-up is in the README's
+  benchmark section (measured on one H200, not yet against every pair on the same card).
 - 180 iterations (70.8 M env steps): both 260-iteration runs had their best evaluation at or
   after the curriculum's end (70 %), and the second's last 30 % did not improve on it.
 

@@ -1,13 +1,9 @@
 """The next GPU run's candidate: the paper experiment with the three changes not yet trained.
 
-- env.observation.encode_qdot = True: the shipped policy (paper, raw qdot normalised) leaves
-  the target turning steadily on the arms (w_deb 4.9e-3 rad/s), a joint-delta bias too small
-  for the observation normaliser to show; qdot asinh-encoded like the body rates.
-- env.solver.max_geom_pairs = BROADPHASE_PAIRS (8): MJX's broad phase, checked to drop no
-  contact along replayed episodes (tests/test_replay.py); its speed-up is in the README's
-  benchmark section (measured on one H200, not yet against every pair on the same card).
-- 180 iterations (70.8 M env steps): both 260-iteration runs had their best evaluation at or
-  after the curriculum's end (70 %), and the second's last 30 % did not improve on it.
+- env.observation.encode_qdot = True, for the shipped policy's w_deb bias;
+- env.solver.max_geom_pairs = BROADPHASE_PAIRS (8), MJX's broad phase (README, Benchmark);
+- 180 iterations (70.8 M env steps), where the 260-iteration runs had reached their best.
+Why each, with the runs behind them: experiments/paper.py's docstring.
 
 Run with `make train EXP=paper_next`. If its best evaluation beats the shipped policy's paper
 ratio (1.39), these values become the defaults of config.py and paper.py, so that plain

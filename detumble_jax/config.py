@@ -42,8 +42,9 @@ def default_config() -> config_dict.ConfigDict:
       ls_iterations=8,  # line-search iterations per Newton iteration (max)
       # MJX broad phase: per geom-type group of contact pairs, run the narrow phase only on
       # the k pairs whose bounding spheres are nearest (-1: all 51 pairs). C MuJoCo ignores
-      # it and tests every pair. BROADPHASE_PAIRS is the k checked to drop no contact; -1
-      # stays the default until a GPU run has measured it (the shipped policy used -1).
+      # it and tests every pair. BROADPHASE_PAIRS is the k checked to drop no contact (and
+      # none dropped in two H100 runs with it); -1 stays the default because the shipped
+      # policy was trained with it, so that `make train` reproduces that run (README, Benchmark).
       max_geom_pairs=-1,
   ))
 
@@ -102,8 +103,7 @@ def default_config() -> config_dict.ConfigDict:
       a_scale=5e-3,  # m/s^2 (v_scale over one 20 ms policy step)
       alpha_scale=5e-3,  # rad/s^2
       # qdot (obs[32:46]) encoded too, with its own scale. Off in the shipped policy's run;
-      # its steady target turn on the arms (w_deb 4.9e-3 rad/s, a joint-delta bias that the
-      # normalised raw qdot hides) makes this the next run's candidate (not yet trained).
+      # one H100 run with it on did not lower the residual w_deb (README, Results).
       encode_qdot=False,
       qdot_scale=1e-4,  # rad/s
   ))

@@ -10,6 +10,7 @@ from ml_collections import config_dict
 from detumble_jax import config as config_lib
 
 EXPERIMENTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "experiments"
+SCRIPTS = ("bench", "arm_hold")  # the modules of experiments/ that are tools, not experiments
 
 
 class ConfigError(ValueError):
@@ -19,7 +20,7 @@ class ConfigError(ValueError):
 def available() -> list:
   """Names of the experiments under experiments/."""
   return sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.py")
-                if not p.stem.startswith("_") and p.stem != "bench")
+                if not p.stem.startswith("_") and p.stem not in SCRIPTS)
 
 
 def load(name: str) -> config_dict.ConfigDict:

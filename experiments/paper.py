@@ -8,9 +8,8 @@ then runs 5 epochs of 4 minibatches. In Brax's terms, with the paper's 4096 envs
 What we run (faster on one H100, same minibatch size of 1024 x 24 samples):
   16384 envs, batch_size 1024 x 16 minibatches = one 24-step unroll per env per
   iteration = 393,216 env steps; 260 iterations = 102 M env steps, 5 epochs each
-  (20,800 minibatch updates against the paper's 40,000). Both H100 runs' best
-  evaluations came at or after the curriculum's end (70 %), the second's at 71.6 M, and
-  its last 30 % did not improve on it: 180 iterations (70.8 M) may do (paper_next.py).
+  (20,800 minibatch updates against the paper's 40,000). Both 260-iteration H100 runs'
+  best evaluations came at or after the curriculum's end (70 %), the second's at 71.6 M.
   The paper's own mapping: `--set ppo.num_envs=4096 --set ppo.batch_size=1024
   --set ppo.num_minibatches=4 --set ppo.num_timesteps=196608000`.
 
@@ -19,10 +18,11 @@ KL 0.044 per update and a drifting deterministic policy): rsl_rl's adaptive-KL
 learning rate (1e-3 start, desired KL 0.01), init_noise_std 0.5 (at 1.0 the arms'
 random joint deltas shake the grasped target at ~0.3 m/s), entropy 1e-3.
 Second H100 run (102 M steps, asinh-encoded body rates, linear qdot): best evaluation
-v_deb 1.2e-3, v_base 1.5e-3, w_deb 4.9e-3, w_base 4.9e-4: the target turned steadily on the
-arms (a joint-delta bias the normalised qdot hid). This second run is the shipped policy
-(checkpoints/paper, its best/). The next run's candidate (qdot encoded, k = 8 broad phase,
-180 iterations) is experiments/paper_next.py.
+v_deb 1.2e-3, v_base 1.5e-3, w_deb 4.9e-3, w_base 4.9e-4, paper ratio 1.39. This second run
+is the shipped policy (checkpoints/paper, its best/).
+Tried since (2026-12-15, one H100, 180 iterations = 70.8 M steps, k = 8 broad phase; each
+run's record is under results/training/): with qdot encoded, best ratio 2.57; without,
+2.49. Neither beat the shipped run.
 """
 
 from ml_collections import config_dict

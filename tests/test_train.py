@@ -1,6 +1,7 @@
 """Training: smoke run, checkpoints, resume, bad input, and a learning signal."""
 
 import json
+import pathlib
 import shutil
 
 from brax.training.agents.ppo import networks as ppo_networks
@@ -145,13 +146,8 @@ def test_every_experiment_loads_validates_and_round_trips(name):
   assert experiment.to_json(experiment.from_dict(json.loads(experiment.to_json(cfg)))) == experiment.to_json(cfg)
 
 
-def test_paper_next_changes_only_its_three_candidate_values():
-  """The candidate differs from paper in qdot encoding, the broad phase and the budget alone."""
-  paper, nxt = (json.loads(experiment.to_json(experiment.load(n))) for n in ("paper", "paper_next"))
-  assert nxt["env"]["observation"]["encode_qdot"] and not paper["env"]["observation"]["encode_qdot"]
-  assert nxt["env"]["solver"]["max_geom_pairs"] == config_lib.BROADPHASE_PAIRS
-  assert nxt["ppo"]["num_timesteps"] == 180 * 16384 * 24
-  for d in (paper, nxt):
-    del d["name"], d["env"]["observation"]["encode_qdot"], d["env"]["solver"]["max_geom_pairs"]
-    del d["ppo"]["num_timesteps"]
-  assert nxt == paper
+@pytest.mark.parametrize("saved", sorted(pathlib.Path(__file__).parents[1].glob("results/training/*/config.json")),
+                         ids=lambda p: p.parent.name)
+def test_recorded_training_runs_configs_rebuild(saved):
+  """The configs of the recorded GPU runs (results/training) still rebuild and validate."""
+  experiment.validate(experiment.from_dict(json.loads(saved.read_text())))

@@ -1,0 +1,83 @@
+"""Probe: how much of a PPO policy's residual its arm commands cause.
+
+  python -m experiments.arm_hold [--checkpoint DIR] [--episodes 50] [--hold-after 5 10] [--out F.json]
+Replays the protocol's episodes (eval's draws, CPU MuJoCo) as the policy acts, then again
+with its 14 arm commands set to zero from each --hold-after time on (dq = 0: the servos hold
+the measured posture) while the base wrench stays the policy's. A diagnostic, not a policy
+to ship: it tells whether the next run should work on the arms' command.
+"""
+
+import argparse
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+from detumble_jax import checkpoints, control, eval as eval_lib, experiment, metrics, replay
+from detumble_jax import policy as policy_lib
+
+
+def with_arms_zeroed(policy, from_step):
+  """The policy, with its arm commands zero from policy step from_step on (a fresh counter)."""
+  count = [0]
+
+  def act(obs):
+    action = np.array(policy(obs), np.float64)
+    if count[0] >= from_step:
+      action[:control.N_JOINTS] = 0.0
+    count[0] += 1
+    return action
+  return act
+
+
+def final_residuals(rp, make_policy, episodes, seed):
+  """Mean final residual norms (v_deb, v_base, w_deb, w_base) over the protocol's episodes."""
+  steps = rp.cfg.timing.episode_steps
+  finals = []
+  for i in range(episodes):
+    draw, noise = eval_lib.episode_inputs(rp, seed, i, steps, nominal=False)
+    finals.append(metrics.residual_norms(replay.run_episode(rp, draw, make_policy(), noise))[-1])
+  return dict(zip(metrics.RESIDUALS, np.mean(finals, axis=0).tolist()))
+
+
+def main(argv=None) -> int:
+  """Prints (and with --out writes) the residuals of the policy and of each arm hold."""
+  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  p.add_argument("--checkpoint", default=str(eval_lib.DEFAULT_CHECKPOINT))
+  p.add_argument("--episodes", type=int, default=50)
+  p.add_argument("--hold-after", type=float, nargs="+", default=[5.0, 10.0], help="s")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--out", help="JSON file to write (must not exist)")
+  a = p.parse_args(argv)
+  if a.out and pathlib.Path(a.out).exists():
+    return _fail(f"{a.out} exists; give a new path")
+  if a.episodes < 1:
+    return _fail("--episodes must be at least 1")
+  try:
+    cfg = experiment.from_dict(checkpoints.read_config(a.checkpoint))
+    policy = policy_lib.load_policy(a.checkpoint)
+  except (checkpoints.CheckpointError, policy_lib.PolicyError) as e:
+    return _fail(str(e))
+  rp = replay.Replayer(cfg.env.to_dict())
+  rows = {"policy": final_residuals(rp, lambda: policy, a.episodes, a.seed)}
+  for t in a.hold_after:
+    step = int(round(t / rp.policy_dt))
+    rows[f"arms zero after {t:g} s"] = final_residuals(
+        rp, lambda: with_arms_zeroed(policy, step), a.episodes, a.seed)
+  for name, r in rows.items():
+    print(f"{name:24s}" + "  ".join(f"{k} {v:.2e}" for k, v in r.items()))
+  if a.out:
+    pathlib.Path(a.out).write_text(json.dumps(
+        {"checkpoint": a.checkpoint, "episodes": a.episodes, "seed": a.seed,
+         "final_residual_means": rows}, indent=1))
+  return 0
+
+
+def _fail(message) -> int:
+  print(f"arm_hold: error: {message}", file=sys.stderr)
+  return 2
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,28 @@
+"""The arm-hold probe: what it zeroes, and its bad input."""
+
+import numpy as np
+
+from detumble_jax import control
+from experiments import arm_hold
+
+
+def test_arms_zeroed_from_the_given_step_and_wrench_kept():
+  act = arm_hold.with_arms_zeroed(lambda obs: np.arange(1.0, 21.0), from_step=2)
+  before, _, after = act(None), act(None), act(None)
+  np.testing.assert_array_equal(before, np.arange(1.0, 21.0))
+  np.testing.assert_array_equal(after[:control.N_JOINTS], 0.0)
+  np.testing.assert_array_equal(after[control.N_JOINTS:], np.arange(15.0, 21.0))
+
+
+def test_missing_checkpoint_is_one_line_and_exit_2(tmp_path, capsys):
+  assert arm_hold.main(["--checkpoint", str(tmp_path / "none"), "--episodes", "1"]) == 2
+  err = capsys.readouterr().err.strip()
+  assert err.startswith("arm_hold: error:") and "\n" not in err
+
+
+def test_existing_out_is_not_overwritten(tmp_path, capsys):
+  out = tmp_path / "probe.json"
+  out.write_text("kept")
+  assert arm_hold.main(["--out", str(out), "--episodes", "1"]) == 2
+  assert out.read_text() == "kept"
+  assert "exists" in capsys.readouterr().err

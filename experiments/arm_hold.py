@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 
-from detumble_jax import checkpoints, control, eval as eval_lib, experiment, metrics, replay
+from detumble_jax import checkpoints, control, eval as eval_lib, experiment, metrics, replay, rewards
 from detumble_jax import policy as policy_lib
 
 
@@ -32,17 +32,23 @@ def with_arms_zeroed(policy, from_step):
 
 
 def final_residuals(rp, make_policy, episodes, seed):
-  """Mean final residual norms (v_deb, v_base, w_deb, w_base) over the protocol's episodes."""
+  """Means over the protocol's episodes: final residual norms, the return and each reward term."""
   steps = rp.cfg.timing.episode_steps
-  finals = []
+  finals, returns, terms = [], [], []
   for i in range(episodes):
     draw, noise = eval_lib.episode_inputs(rp, seed, i, steps, nominal=False)
-    finals.append(metrics.residual_norms(replay.run_episode(rp, draw, make_policy(), noise))[-1])
-  return dict(zip(metrics.RESIDUALS, np.mean(finals, axis=0).tolist()))
+    ep = replay.run_episode(rp, draw, make_policy(), noise)
+    finals.append(metrics.residual_norms(ep)[-1])
+    returns.append(ep["reward"].sum())
+    terms.append(ep["reward_terms"].sum(axis=0))
+  row = dict(zip(metrics.RESIDUALS, np.mean(finals, axis=0).tolist()))
+  row["return"] = float(np.mean(returns))
+  row.update({f"return/{t}": float(v) for t, v in zip(rewards.TERMS, np.mean(terms, axis=0))})
+  return row
 
 
 def main(argv=None) -> int:
-  """Prints (and with --out writes) the residuals of the policy and of each arm hold."""
+  """Prints (and with --out writes) residuals and returns of the policy and each arm hold."""
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
   p.add_argument("--checkpoint", default=str(eval_lib.DEFAULT_CHECKPOINT))
   p.add_argument("--episodes", type=int, default=50)
@@ -66,7 +72,8 @@ def main(argv=None) -> int:
     rows[f"arms zero after {t:g} s"] = final_residuals(
         rp, lambda: with_arms_zeroed(policy, step), a.episodes, a.seed)
   for name, r in rows.items():
-    print(f"{name:24s}" + "  ".join(f"{k} {v:.2e}" for k, v in r.items()))
+    print(f"{name:24s}" + "  ".join(f"{k} {r[k]:.2e}" for k in metrics.RESIDUALS)
+          + f"  return {r['return']:.1f}")
   if a.out:
     pathlib.Path(a.out).write_text(json.dumps(
         {"checkpoint": a.checkpoint, "episodes": a.episodes, "seed": a.seed,

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from detumble_jax import control
+from detumble_jax import config as config_lib, control, policy as policy_lib, replay
 from experiments import arm_hold
 
 
@@ -12,6 +12,18 @@ def test_arms_zeroed_from_the_given_step_and_wrench_kept():
   np.testing.assert_array_equal(before, np.arange(1.0, 21.0))
   np.testing.assert_array_equal(after[:control.N_JOINTS], 0.0)
   np.testing.assert_array_equal(after[control.N_JOINTS:], np.arange(15.0, 21.0))
+
+
+def test_zero_policy_row_is_its_own_arm_hold_and_terms_add_up():
+  """Zeroing a zero policy's arms changes nothing; the return is the sum of its terms."""
+  rp = replay.Replayer(config_lib.default_config())
+  row = arm_hold.final_residuals(rp, policy_lib.ZeroPolicy, 1, seed=0)
+  held = arm_hold.final_residuals(
+      rp, lambda: arm_hold.with_arms_zeroed(policy_lib.ZeroPolicy(), 0), 1, seed=0)
+  assert row == held
+  terms = sum(v for k, v in row.items() if k.startswith("return/"))
+  np.testing.assert_allclose(row["return"], terms, rtol=1e-9)
+  assert all(0.0 < row[k] < 1.0 for k in ("v_deb", "v_base", "w_deb", "w_base"))
 
 
 def test_missing_checkpoint_is_one_line_and_exit_2(tmp_path, capsys):

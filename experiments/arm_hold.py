@@ -31,7 +31,7 @@ def with_arms_zeroed(policy, from_step):
   return act
 
 
-def final_residuals(rp, make_policy, episodes, seed):
+def episode_means(rp, make_policy, episodes, seed):
   """Means over the protocol's episodes: final residual norms, the return and each reward term."""
   steps = rp.cfg.timing.episode_steps
   finals, returns, terms = [], [], []
@@ -66,10 +66,10 @@ def main(argv=None) -> int:
   except (checkpoints.CheckpointError, policy_lib.PolicyError) as e:
     return _fail(str(e))
   rp = replay.Replayer(cfg.env.to_dict())
-  rows = {"policy": final_residuals(rp, lambda: policy, a.episodes, a.seed)}
+  rows = {"policy": episode_means(rp, lambda: policy, a.episodes, a.seed)}
   for t in a.hold_after:
     step = int(round(t / rp.policy_dt))
-    rows[f"arms zero after {t:g} s"] = final_residuals(
+    rows[f"arms zero after {t:g} s"] = episode_means(
         rp, lambda: with_arms_zeroed(policy, step), a.episodes, a.seed)
   for name, r in rows.items():
     print(f"{name:24s}" + "  ".join(f"{k} {r[k]:.2e}" for k in metrics.RESIDUALS)

@@ -17,8 +17,8 @@ def test_arms_zeroed_from_the_given_step_and_wrench_kept():
 def test_zero_policy_row_is_its_own_arm_hold_and_terms_add_up():
   """Zeroing a zero policy's arms changes nothing; the return is the sum of its terms."""
   rp = replay.Replayer(config_lib.default_config())
-  row = arm_hold.final_residuals(rp, policy_lib.ZeroPolicy, 1, seed=0)
-  held = arm_hold.final_residuals(
+  row = arm_hold.episode_means(rp, policy_lib.ZeroPolicy, 1, seed=0)
+  held = arm_hold.episode_means(
       rp, lambda: arm_hold.with_arms_zeroed(policy_lib.ZeroPolicy(), 0), 1, seed=0)
   assert row == held
   terms = sum(v for k, v in row.items() if k.startswith("return/"))

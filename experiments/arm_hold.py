@@ -14,7 +14,7 @@ import sys
 
 import numpy as np
 
-from detumble_jax import checkpoints, control, eval as eval_lib, experiment, metrics, replay, rewards
+from detumble_jax import checkpoints, control, eval as eval_lib, metrics, replay, rewards
 from detumble_jax import policy as policy_lib
 
 
@@ -50,7 +50,7 @@ def episode_means(rp, make_policy, episodes, seed):
 def main(argv=None) -> int:
   """Prints (and with --out writes) residuals and returns of the policy and each arm hold."""
   p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  p.add_argument("--checkpoint", default=str(eval_lib.DEFAULT_CHECKPOINT))
+  p.add_argument("--checkpoint", help=f"run directory; default {eval_lib.DEFAULT_CHECKPOINT}")
   p.add_argument("--episodes", type=int, default=50)
   p.add_argument("--hold-after", type=float, nargs="+", default=[5.0, 10.0], help="s")
   p.add_argument("--seed", type=int, default=0)
@@ -61,11 +61,12 @@ def main(argv=None) -> int:
   if a.episodes < 1:
     return _fail("--episodes must be at least 1")
   try:
-    cfg = experiment.from_dict(checkpoints.read_config(a.checkpoint))
-    policy = policy_lib.load_policy(a.checkpoint)
-  except (checkpoints.CheckpointError, policy_lib.PolicyError) as e:
+    args = argparse.Namespace(checkpoint=a.checkpoint, policy="ppo")
+    cfg, ckpt, _ = eval_lib.load_env_config(args)
+    policy = policy_lib.load_policy(ckpt)
+  except (checkpoints.CheckpointError, policy_lib.PolicyError, eval_lib.EvalError) as e:
     return _fail(str(e))
-  rp = replay.Replayer(cfg.env.to_dict())
+  rp = replay.Replayer(cfg)
   rows = {"policy": episode_means(rp, lambda: policy, a.episodes, a.seed)}
   for t in a.hold_after:
     step = int(round(t / rp.policy_dt))
@@ -76,8 +77,8 @@ def main(argv=None) -> int:
           + f"  return {r['return']:.1f}")
   if a.out:
     pathlib.Path(a.out).write_text(json.dumps(
-        {"checkpoint": a.checkpoint, "episodes": a.episodes, "seed": a.seed,
-         "final_residual_means": rows}, indent=1))
+        {"checkpoint": str(ckpt), "episodes": a.episodes, "seed": a.seed, "means": rows},
+        indent=1))
   return 0
 
 

@@ -83,6 +83,10 @@ def validate(cfg: config_dict.ConfigDict) -> None:
     raise ConfigError(f"config value out of range: ppo.discounting = {p.discounting!r}")
   if p.learning_rate <= 0:
     raise ConfigError(f"config value out of range: ppo.learning_rate = {p.learning_rate!r}")
+  lo, hi = p.get("learning_rate_schedule_min_lr", 1e-5), p.get("learning_rate_schedule_max_lr", 1e-2)
+  if not 0.0 < lo <= hi:
+    raise ConfigError(f"config value out of range: ppo.learning_rate_schedule_min_lr = {lo!r}"
+                      f" (must be positive and at most the max, {hi!r})")
 
 
 def to_json(cfg: config_dict.ConfigDict) -> str:

@@ -55,6 +55,9 @@ def config() -> config_dict.ConfigDict:
       learning_rate=1e-3,
       learning_rate_schedule="ADAPTIVE_KL",
       desired_kl=0.01,
+      # the adaptive rate's bounds (rsl_rl's and Brax's); it changes by 1.5x per minibatch
+      learning_rate_schedule_min_lr=1e-5,
+      learning_rate_schedule_max_lr=1e-2,
       entropy_cost=1e-3,
       discounting=0.99,
       gae_lambda=0.95,

@@ -91,6 +91,8 @@ def test_resume_of_a_finished_run_does_nothing(smoke_run, capsys):
     (["--exp", "smoke", "--set", "ppo.no_such_key=1"], "unknown config key"),
     (["--exp", "smoke", "--set", "env.action.kappa=2.0"], "action.kappa"),
     (["--exp", "smoke", "--set", "ppo.learning_rate=fast"], "bad value for ppo.learning_rate"),
+    (["--exp", "smoke", "--set", "ppo.learning_rate_schedule_min_lr=0.1"],
+     "learning_rate_schedule_min_lr"),
     (["--exp", "smoke", "--out", "/proc/forbidden/run"], "error"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, capsys):

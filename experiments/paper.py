@@ -27,11 +27,11 @@ run's record is under results/training/): with qdot encoded, best ratio 2.57; wi
 
 from ml_collections import config_dict
 
-from detumble_jax.config import default_config
+from detumble_jax.config import BROADPHASE_PAIRS, default_config
 
 NUM_ENVS = 16384
 UNROLL = 24
-MINIBATCHES = 16
+MINIBATCHES = 4
 ITERATIONS = 260
 
 
@@ -41,6 +41,7 @@ def config() -> config_dict.ConfigDict:
   c.name = "paper"
   c.env = default_config()
   c.env.curriculum.fixed_level = -1.0  # the curriculum of section III-A
+  c.env.solver.max_geom_pairs = BROADPHASE_PAIRS  # MJX broad phase: drops no contact, 1.17x
   c.network = config_dict.ConfigDict(dict(
       policy_hidden=(256, 256, 256), value_hidden=(256, 256, 256), activation="tanh",
       init_noise_std=0.5))

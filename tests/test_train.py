@@ -134,10 +134,10 @@ def test_config_saved_before_a_key_existed_replays_as_it_ran():
   assert cfg.env.solver.iterations == saved["env"]["solver"]["iterations"]
   del saved["env"]["solver"]["max_geom_pairs"]
   assert experiment.from_dict(saved).env.solver.max_geom_pairs == -1  # every pair, as it ran
-  today = experiment.from_dict(json.loads(experiment.to_json(experiment.load("paper"))))
-  defaults = config_lib.default_config()
+  paper = experiment.load("paper")
+  today = experiment.from_dict(json.loads(experiment.to_json(paper)))
   for dotted in experiment.LEGACY_VALUES:  # a config saved today replays with today's values
-    assert config_lib.lookup(today.env, dotted) == config_lib.lookup(defaults, dotted)
+    assert config_lib.lookup(today.env, dotted) == config_lib.lookup(paper.env, dotted)
 
 
 @pytest.mark.parametrize("name", experiment.available())

@@ -53,8 +53,7 @@ def network_factory(net):
       ppo_networks.make_ppo_networks,
       policy_hidden_layer_sizes=tuple(net.policy_hidden),
       value_hidden_layer_sizes=tuple(net.value_hidden),
-      activation=getattr(jax.nn, net.activation),
-      init_noise_std=net.init_noise_std)
+      activation=getattr(jax.nn, net.activation))
 
 
 def prepare_run_dir(out, exp_name) -> pathlib.Path:

@@ -15,8 +15,11 @@ What we run (faster on one H100, same minibatch size of 1024 x 24 samples):
 
 Tuned where the paper is silent (first H100 run, 2026-12-14: lr 3e-4 fixed gave
 KL 0.044 per update and a drifting deterministic policy): rsl_rl's adaptive-KL
-learning rate (1e-3 start, desired KL 0.01), init_noise_std 0.5 (at 1.0 the arms'
-random joint deltas shake the grasped target at ~0.3 m/s), entropy 1e-3.
+learning rate (1e-3 start, desired KL 0.01), entropy 1e-3. The exploration noise is Brax's
+tanh_normal one: a state-dependent std, softplus of the policy MLP's second half + 0.001,
+about 0.69 at initialisation. (Every run up to 2026-12-15 also set network.init_noise_std
+= 0.5, meant to halve the arms' initial shaking; Brax reads it only for its 'normal'
+distribution, so it never had an effect, and it is gone from the config.)
 Second H100 run (102 M steps, asinh-encoded body rates, linear qdot): best evaluation
 v_deb 1.2e-3, v_base 1.5e-3, w_deb 4.9e-3, w_base 4.9e-4, paper ratio 1.39. This second run
 is the shipped policy (checkpoints/paper, its best/).
@@ -27,11 +30,11 @@ run's record is under results/training/): with qdot encoded, best ratio 2.57; wi
 
 from ml_collections import config_dict
 
-from detumble_jax.config import BROADPHASE_PAIRS, default_config
+from detumble_jax.config import default_config
 
 NUM_ENVS = 16384
 UNROLL = 24
-MINIBATCHES = 4
+MINIBATCHES = 16
 ITERATIONS = 260
 
 
@@ -41,10 +44,8 @@ def config() -> config_dict.ConfigDict:
   c.name = "paper"
   c.env = default_config()
   c.env.curriculum.fixed_level = -1.0  # the curriculum of section III-A
-  c.env.solver.max_geom_pairs = BROADPHASE_PAIRS  # MJX broad phase: drops no contact, 1.17x
   c.network = config_dict.ConfigDict(dict(
-      policy_hidden=(256, 256, 256), value_hidden=(256, 256, 256), activation="tanh",
-      init_noise_std=0.5))
+      policy_hidden=(256, 256, 256), value_hidden=(256, 256, 256), activation="tanh"))
   c.ppo = config_dict.ConfigDict(dict(
       num_timesteps=ITERATIONS * NUM_ENVS * UNROLL,
       num_envs=NUM_ENVS,

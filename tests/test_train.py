@@ -153,3 +153,21 @@ def test_every_experiment_loads_validates_and_round_trips(name):
 def test_recorded_training_runs_configs_rebuild(saved):
   """The configs of the recorded GPU runs (results/training) still rebuild and validate."""
   experiment.validate(experiment.from_dict(json.loads(saved.read_text())))
+
+
+def _flat(d, prefix=""):
+  """A nested dict as {dotted key: value}."""
+  out = {}
+  for k, v in d.items():
+    out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+  return out
+
+
+def test_paper_rsl_is_paper_with_rsl_rl_update_structure():
+  """The candidate differs from paper only where its docstring says: 20 Adam steps per iteration."""
+  paper = _flat(json.loads(experiment.to_json(experiment.load("paper"))))
+  rsl = _flat(json.loads(experiment.to_json(experiment.load("paper_rsl"))))
+  changed = {k for k in paper if paper[k] != rsl[k]}
+  assert changed == {"name", "env.solver.max_geom_pairs", "ppo.num_minibatches", "ppo.batch_size"}
+  assert rsl["ppo.num_minibatches"] * rsl["ppo.num_updates_per_batch"] == 20
+  assert rsl["ppo.batch_size"] * rsl["ppo.num_minibatches"] == paper["ppo.num_envs"]

@@ -1,0 +1,34 @@
+"""Candidate for the next GPU run: paper with rsl_rl's update structure and the k = 8 broad phase.
+
+Not yet trained (2026-12-15: no GPU machine started in ten requests). What it tests:
+in all four 260- and 180-iteration H100 runs of `paper` the adaptive learning rate fell to its
+floor (1e-5) by 14-30 M env steps and stayed there, with the per-minibatch KL at 0.011-0.015
+whatever the rate (0.016 at 2.2e-4, 0.011 at 1.5e-5). At 1e-5 Adam moves a parameter at
+most ~1e-5 per step, so the ~21,000 updates of a run cannot undo what the first millions of
+steps learnt: the shipped policy's deterministic arm command at rest is the same vector in
+every episode (0.24, -0.21, ..., -0.82 of dq_max), and that command leaves most of its w_deb
+residual (experiments/arm_hold.py). rsl_rl, which the paper ran, takes 4 minibatches x 5
+epochs = 20 Adam steps per iteration; `paper` takes 16 x 5 = 80 (the same minibatch size,
+four times the steps), and the KL, measured against the rollout's policy, grows with the
+steps taken since the rollout. Here: 4 minibatches of 4096 envs x 24 steps, 20 steps per
+iteration, everything else as `paper`.
+It wins if its 1000-episode replay beats the shipped paper ratio, 1.39; the run's
+metrics.jsonl shows whether the rate stays above its floor.
+"""
+
+from ml_collections import config_dict
+
+from detumble_jax.config import BROADPHASE_PAIRS
+from experiments import paper
+
+MINIBATCHES = 4
+
+
+def config() -> config_dict.ConfigDict:
+  """The paper experiment with 4 minibatches per epoch and the k = 8 broad phase."""
+  c = paper.config()
+  c.name = "paper_rsl"
+  c.env.solver.max_geom_pairs = BROADPHASE_PAIRS
+  c.ppo.num_minibatches = MINIBATCHES
+  c.ppo.batch_size = c.ppo.num_envs // MINIBATCHES
+  return c

@@ -1,13 +1,14 @@
 """Candidate for the next GPU run: paper with rsl_rl's update structure and the k = 8 broad phase.
 
-Not yet trained (2026-12-15: no GPU machine started in ten requests). What it tests:
+Not yet trained (2026-12-15: of eleven requests, one machine started and was taken back). What it tests:
 in all four 260- and 180-iteration H100 runs of `paper` the adaptive learning rate fell to its
 floor (1e-5) by 14-30 M env steps and stayed there, with the per-minibatch KL at 0.011-0.015
 whatever the rate (0.016 at 2.2e-4, 0.011 at 1.5e-5). At 1e-5 Adam moves a parameter at
 most ~1e-5 per step, so the ~21,000 updates of a run cannot undo what the first millions of
-steps learnt: the shipped policy's deterministic arm command at rest is the same vector in
-every episode (0.24, -0.21, ..., -0.82 of dq_max), and that command leaves most of its w_deb
-residual (experiments/arm_hold.py). rsl_rl, which the paper ran, takes 4 minibatches x 5
+steps learnt: the shipped policy's deterministic arm command over the last 5 s is the same
+vector in each of the protocol's first three episodes (0.24, -0.21, ..., -0.82 of dq_max,
+varying by at most 0.15 over time), and that command leaves most of its w_deb residual
+(experiments/arm_hold.py). rsl_rl, which the paper ran, takes 4 minibatches x 5
 epochs = 20 Adam steps per iteration; `paper` takes 16 x 5 = 80 (the same minibatch size,
 four times the steps), and the KL, measured against the rollout's policy, grows with the
 steps taken since the rollout. Here: 4 minibatches of 4096 envs x 24 steps, 20 steps per

@@ -1,6 +1,7 @@
 """Candidate for the next GPU run: paper with rsl_rl's update structure and the k = 8 broad phase.
 
-Not yet trained (2026-12-15: of eleven requests, one machine started and was taken back). What it tests:
+Not yet trained (2026-12-15: of twelve requests one machine started, and it was taken back
+before the job finished). What it tests:
 in all four 260- and 180-iteration H100 runs of `paper` the adaptive learning rate fell to its
 floor (1e-5) by 14-30 M env steps and stayed there, with the per-minibatch KL at 0.011-0.015
 whatever the rate (0.016 at 2.2e-4, 0.011 at 1.5e-5). At 1e-5 Adam moves a parameter at

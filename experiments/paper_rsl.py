@@ -3,9 +3,9 @@
 Not yet trained (2026-12-15: of twelve requests one machine started, and it was taken back
 before the job finished). What it tests:
 in all four 260- and 180-iteration H100 runs of `paper` the adaptive learning rate fell to its
-floor (1e-5) by 14-30 M env steps and stayed there, with the per-minibatch KL at 0.011-0.015
+floor (1e-5) by 10-30 M env steps and stayed there, with the per-minibatch KL at 0.010-0.015
 whatever the rate (0.016 at 2.2e-4, 0.011 at 1.5e-5). At 1e-5 Adam moves a parameter at
-most ~1e-5 per step, so the ~21,000 updates of a run cannot undo what the first millions of
+most ~1e-5 per step, so the 14,400-20,800 Adam steps of a run cannot undo what the first millions of
 steps learnt: the shipped policy's deterministic arm command over the last 5 s is the same
 vector in each of the protocol's first three episodes (0.24, -0.21, ..., -0.82 of dq_max,
 varying by at most 0.15 over time), and that command leaves most of its w_deb residual

@@ -17,7 +17,7 @@ Tuned where the paper is silent (first H100 run, 2026-12-14: lr 3e-4 fixed gave
 KL 0.044 per update and a drifting deterministic policy): rsl_rl's adaptive-KL
 learning rate (1e-3 start, desired KL 0.01), entropy 1e-3. The exploration noise is Brax's
 tanh_normal one: a state-dependent std, softplus of the policy MLP's second half + 0.001,
-about 0.69 at initialisation. (Every run up to 2026-12-15 also set network.init_noise_std
+0.7 on average at initialisation. (Every run up to 2026-12-15 also set network.init_noise_std
 = 0.5, meant to halve the arms' initial shaking; Brax reads it only for its 'normal'
 distribution, so it never had an effect, and it is gone from the config.)
 Second H100 run (102 M steps, asinh-encoded body rates, linear qdot): best evaluation

@@ -10,7 +10,7 @@ from ml_collections import config_dict
 from detumble_jax import config as config_lib
 
 EXPERIMENTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "experiments"
-SCRIPTS = ("bench", "arm_hold")  # the modules of experiments/ that are tools, not experiments
+SCRIPTS = ("bench", "arm_hold", "kl_probe")  # the modules of experiments/ that are tools, not experiments
 
 
 class ConfigError(ValueError):

@@ -6,8 +6,9 @@ Restores a run's networks and normaliser (Brax's restore_params) and runs a few 
 iterations from them at one learning rate (the adaptive schedule with both bounds set to it),
 the full initial distribution, and the run's own settings otherwise; reports Brax's
 per-iteration training/kl_mean (the mean over the iteration's minibatch steps and samples of
-the KL to the rollout's policy, summed over the 20 action dimensions). It tells where the adaptive-KL schedule (target ppo.desired_kl; the rate falls above twice it,
-rises below half) settles for that policy.
+the KL to the rollout's policy, summed over the 20 action dimensions). It tells where the
+adaptive-KL schedule (target ppo.desired_kl; the rate falls above twice it, rises below half)
+settles for that policy.
 """
 
 import argparse

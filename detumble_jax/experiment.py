@@ -10,7 +10,8 @@ from ml_collections import config_dict
 from detumble_jax import config as config_lib
 
 EXPERIMENTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "experiments"
-SCRIPTS = ("bench", "arm_hold", "kl_probe")  # the modules of experiments/ that are tools, not experiments
+# the modules of experiments/ that are tools, not experiments
+SCRIPTS = ("bench", "arm_hold", "kl_probe")
 
 
 class ConfigError(ValueError):
@@ -83,7 +84,9 @@ def validate(cfg: config_dict.ConfigDict) -> None:
     raise ConfigError(f"config value out of range: ppo.discounting = {p.discounting!r}")
   if p.learning_rate <= 0:
     raise ConfigError(f"config value out of range: ppo.learning_rate = {p.learning_rate!r}")
-  lo, hi = p.get("learning_rate_schedule_min_lr", 1e-5), p.get("learning_rate_schedule_max_lr", 1e-2)
+  # configs saved before these keys existed ran with Brax's defaults
+  lo = p.get("learning_rate_schedule_min_lr", 1e-5)
+  hi = p.get("learning_rate_schedule_max_lr", 1e-2)
   if not 0.0 < lo <= hi:
     raise ConfigError(f"config value out of range: ppo.learning_rate_schedule_min_lr = {lo!r}"
                       f" (must be positive and at most the max, {hi!r})")

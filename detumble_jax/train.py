@@ -56,6 +56,15 @@ def network_factory(net):
       activation=getattr(jax.nn, net.activation))
 
 
+def ppo_train_args(cfg) -> dict:
+  """ppo.train's env, wrapper, networks and ppo values; callers add the budget and evals."""
+  from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
+  from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
+  ppo = {k: v for k, v in cfg.ppo.items() if k not in ("num_timesteps", "num_evals")}
+  return dict(environment=DetumbleEnv(cfg.env), episode_length=cfg.env.timing.episode_steps,
+              wrap_env_fn=wrap_for_training, network_factory=network_factory(cfg.network), **ppo)
+
+
 def prepare_run_dir(out, exp_name) -> pathlib.Path:
   """A new, writable, empty run directory (never one holding results)."""
   stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -210,7 +219,6 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
   from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
   from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
-  from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
 
   p = cfg.ppo
   eval_cfg = cfg.env.copy_and_resolve_references()
@@ -218,16 +226,12 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
   interval = p.num_timesteps / max(p.num_evals - 1, 1)
   num_evals = max(2, math.ceil(remaining / interval) + 1)
   recorder = Recorder(cfg, run_dir, done_before, quiet)
-  kwargs = {k: v for k, v in p.items() if k not in ("num_timesteps", "num_evals")}
   ppo.train(
-      environment=DetumbleEnv(cfg.env), eval_env=DetumbleEnv(eval_cfg),
-      num_timesteps=remaining, num_evals=num_evals,
-      episode_length=cfg.env.timing.episode_steps, wrap_env_fn=wrap_for_training,
-      network_factory=network_factory(cfg.network),
+      eval_env=DetumbleEnv(eval_cfg), num_timesteps=remaining, num_evals=num_evals,
       restore_params=None if restore is None else checkpoints.tree_to_params(restore),
       progress_fn=recorder.progress, policy_params_fn=recorder.save,
       log_training_metrics=cfg.run.get("log_training_metrics", True),
-      training_metrics_steps=int(interval), **kwargs)
+      training_metrics_steps=int(interval), **ppo_train_args(cfg))
   try:
     from detumble_jax import plots  # pylint: disable=import-outside-toplevel
     plots.training_curve(run_dir / "metrics.jsonl", run_dir / "training_curve.png")

@@ -34,14 +34,9 @@ def parse_variant(text):
 def kl_rows(cfg, restore, num_envs, iterations, minibatches, lr):
   """Per-iteration training metrics (kl_mean, std, rate) of PPO from restore at a constant rate."""
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
-  from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
-  from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
   cfg = cfg.copy_and_resolve_references()
   cfg.env.curriculum.fixed_level = 1.0
   p = cfg.ppo
-  if num_envs % minibatches:
-    raise experiment.ConfigError(
-        f"--envs {num_envs} is not a multiple of {minibatches} minibatches")
   p.num_envs, p.num_minibatches, p.batch_size = num_envs, minibatches, num_envs // minibatches
   # the adaptive-KL schedule pinned to one rate: as in training, Brax then updates the
   # normaliser after the minibatch steps, so their KL sees the rollout's normaliser (with a
@@ -51,12 +46,10 @@ def kl_rows(cfg, restore, num_envs, iterations, minibatches, lr):
   p.num_timesteps = num_envs * p.unroll_length * iterations
   rows = []
   keep = ("training/kl_mean", "training/policy_dist_mean_std", "training/learning_rate")
-  ppo.train(environment=DetumbleEnv(cfg.env), num_timesteps=p.num_timesteps,
-            num_evals=iterations + 1, episode_length=cfg.env.timing.episode_steps,
-            wrap_env_fn=wrap_for_training, network_factory=train.network_factory(cfg.network),
-            restore_params=restore, run_evals=False, log_training_metrics=False,
+  ppo.train(num_timesteps=p.num_timesteps, num_evals=iterations + 1, restore_params=restore,
+            run_evals=False, log_training_metrics=False,
             progress_fn=lambda _, m: rows.append({k: float(m[k]) for k in keep if k in m}),
-            **{k: v for k, v in p.items() if k not in ("num_timesteps", "num_evals")})
+            **train.ppo_train_args(cfg))
   return rows
 
 
@@ -74,6 +67,9 @@ def main(argv=None) -> int:
     return _fail(f"{a.out} exists; give a new path")
   if a.envs < 1 or a.iterations < 1:
     return _fail("--envs and --iterations must be at least 1")
+  for mb, _ in a.variant:  # checked before any variant trains, so none is lost to a later one
+    if a.envs % mb:
+      return _fail(f"--envs {a.envs} is not a multiple of {mb} minibatches")
   run_dir = pathlib.Path(a.checkpoint) if a.checkpoint else eval_lib.DEFAULT_CHECKPOINT
   try:
     cfg = experiment.from_dict(checkpoints.read_config(run_dir))
@@ -82,7 +78,7 @@ def main(argv=None) -> int:
     results = [{"minibatches": mb, "learning_rate": lr,
                 "rows": kl_rows(cfg, restore, a.envs, a.iterations, mb, lr)}
                for mb, lr in a.variant]
-  except (checkpoints.CheckpointError, experiment.ConfigError) as e:
+  except checkpoints.CheckpointError as e:
     return _fail(str(e))
   for r in results:
     kl = "  ".join(f"{row.get('training/kl_mean', float('nan')):.4f}" for row in r["rows"])

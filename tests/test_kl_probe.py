@@ -15,10 +15,14 @@ def test_higher_rate_moves_the_policy_further(smoke_run, tmp_path):
   assert 0.0 <= slow < fast and fast > 100 * slow
 
 
-def test_missing_checkpoint_and_existing_out_are_one_line_errors(tmp_path, capsys):
+def test_bad_input_is_one_line_error(tmp_path, capsys):
   assert kl_probe.main(["--checkpoint", str(tmp_path / "nothing")]) == 2
   assert "no config.json" in capsys.readouterr().err
   (tmp_path / "taken.json").write_text("{}")
   assert kl_probe.main(["--out", str(tmp_path / "taken.json")]) == 2
   err = capsys.readouterr().err.strip()
   assert "exists" in err and len(err.splitlines()) == 1
+  # checked before any variant trains: the valid 2-minibatch variant first would take minutes
+  assert kl_probe.main(["--checkpoint", str(tmp_path / "nothing"), "--envs", "6",
+                        "--variant", "2:1e-5", "4:1e-5"]) == 2
+  assert "not a multiple of 4 minibatches" in capsys.readouterr().err

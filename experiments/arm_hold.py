@@ -5,6 +5,10 @@ Replays the protocol's episodes (eval's draws, CPU MuJoCo) as the policy acts, t
 with its 14 arm commands set to zero from each --hold-after time on (dq = 0: the servos hold
 the measured posture) while the base wrench stays the policy's. A diagnostic, not a policy
 to ship: it tells whether the next run should work on the arms' command.
+It also reports, at the end of the first episode, how the arm command depends on the
+previous action the policy observes (obs[46:66]): the command with that input zeroed, and
+where the loop a <- policy(obs with prev action a) settles from a = 0 with the rest of the
+observation held.
 """
 
 import argparse
@@ -14,7 +18,8 @@ import sys
 
 import numpy as np
 
-from detumble_jax import checkpoints, control, eval as eval_lib, metrics, replay, rewards
+from detumble_jax import checkpoints, control, eval as eval_lib, metrics, observe, replay
+from detumble_jax import rewards
 from detumble_jax import policy as policy_lib
 
 
@@ -29,6 +34,28 @@ def with_arms_zeroed(policy, from_step):
     count[0] += 1
     return action
   return act
+
+
+PREV_ACTION = slice(observe.OBS_SIZE - control.N_JOINTS - control.N_WRENCH, observe.OBS_SIZE)
+
+
+def prev_action_loop(policy, obs, iterations=200):
+  """Arm commands at obs: as observed, with the previous action zeroed, and the loop's end."""
+  with_prev = lambda a: np.concatenate([obs[:PREV_ACTION.start], a])
+  zero = np.zeros(control.N_JOINTS + control.N_WRENCH)
+  a = zero
+  for _ in range(iterations):
+    a = np.clip(np.asarray(policy(with_prev(a)), np.float64), -1.0, 1.0)
+  arms = lambda x: np.asarray(x, np.float64)[:control.N_JOINTS].tolist()
+  return {"observed_prev_action": arms(obs[PREV_ACTION]), "command": arms(policy(obs)),
+          "command_prev_action_zero": arms(policy(with_prev(zero))),
+          f"loop_end_{iterations}": arms(a)}
+
+
+def final_observation(rp, policy, seed):
+  """The observation after the last step of the protocol's first episode under policy."""
+  draw, noise = eval_lib.episode_inputs(rp, seed, 0, rp.cfg.timing.episode_steps, nominal=False)
+  return replay.run_episode(rp, draw, policy, noise)["obs"][-1]
 
 
 def episode_means(rp, make_policy, episodes, seed):
@@ -75,10 +102,13 @@ def main(argv=None) -> int:
   for name, r in rows.items():
     print(f"{name:24s}" + "  ".join(f"{k} {r[k]:.2e}" for k in metrics.RESIDUALS)
           + f"  return {r['return']:.1f}")
+  loop = prev_action_loop(policy, final_observation(rp, policy, a.seed))
+  for name, arms in loop.items():
+    print(f"arm command, {name:26s}" + " ".join(f"{x:+.2f}" for x in arms))
   if a.out:
     pathlib.Path(a.out).write_text(json.dumps(
-        {"checkpoint": str(ckpt), "episodes": a.episodes, "seed": a.seed, "means": rows},
-        indent=1))
+        {"checkpoint": str(ckpt), "episodes": a.episodes, "seed": a.seed, "means": rows,
+         "prev_action_loop_first_episode_end": loop}, indent=1))
   return 0
 
 

@@ -38,3 +38,16 @@ def test_existing_out_is_not_overwritten(tmp_path, capsys):
   assert arm_hold.main(["--out", str(out), "--episodes", "1"]) == 2
   assert out.read_text() == "kept"
   assert "exists" in capsys.readouterr().err
+
+
+def test_prev_action_loop_settles_where_the_command_repeats_the_previous_one():
+  """A policy a = 0.5 a_prev + 0.1 (arms) settles at 0.2; with a_prev = 0 it commands 0.1."""
+  def policy(obs):
+    return 0.5 * obs[arm_hold.PREV_ACTION] + 0.1
+  obs = np.zeros(66)
+  obs[arm_hold.PREV_ACTION] = 0.6
+  loop = arm_hold.prev_action_loop(policy, obs, iterations=60)
+  np.testing.assert_allclose(loop["command"], 0.4)
+  np.testing.assert_allclose(loop["command_prev_action_zero"], 0.1)
+  np.testing.assert_allclose(loop["loop_end_60"], 0.2, atol=1e-12)
+  assert len(loop["observed_prev_action"]) == control.N_JOINTS

@@ -59,16 +59,23 @@ def final_observation(rp, policy, seed):
 
 
 def episode_means(rp, make_policy, episodes, seed):
-  """Means over the protocol's episodes: final residual norms, the return and each reward term."""
+  """Means over the protocol's episodes: final residual norms, the return, each reward term,
+  and the coupled system's angular momentum at the start and the end (kg m^2/s, world)."""
   steps = rp.cfg.timing.episode_steps
-  finals, returns, terms = [], [], []
+  finals, returns, terms, l0, l1 = [], [], [], [], []
   for i in range(episodes):
     draw, noise = eval_lib.episode_inputs(rp, seed, i, steps, nominal=False)
     ep = replay.run_episode(rp, draw, make_policy(), noise)
     finals.append(metrics.residual_norms(ep)[-1])
     returns.append(ep["reward"].sum())
     terms.append(ep["reward_terms"].sum(axis=0))
+    l0.append(ep["L0"])
+    l1.append(ep["L_final"])
   row = dict(zip(metrics.RESIDUALS, np.mean(finals, axis=0).tolist()))
+  row["|L0|"] = float(np.mean(np.linalg.norm(l0, axis=1)))
+  row["|L_final|"] = float(np.mean(np.linalg.norm(l1, axis=1)))
+  row["L_final"] = np.mean(l1, axis=0).tolist()
+  row["L_final_std"] = np.std(l1, axis=0).tolist()
   row["return"] = float(np.mean(returns))
   row.update({f"return/{t}": float(v) for t, v in zip(rewards.TERMS, np.mean(terms, axis=0))})
   return row
@@ -101,7 +108,7 @@ def main(argv=None) -> int:
         rp, lambda: with_arms_zeroed(policy, step), a.episodes, a.seed)
   for name, r in rows.items():
     print(f"{name:24s}" + "  ".join(f"{k} {r[k]:.2e}" for k in metrics.RESIDUALS)
-          + f"  return {r['return']:.1f}")
+          + f"  |L| {r['|L0|']:.3f} -> {r['|L_final|']:.3f}  return {r['return']:.1f}")
   loop = prev_action_loop(policy, final_observation(rp, policy, a.seed))
   for name, arms in loop.items():
     print(f"arm command, {name:26s}" + " ".join(f"{x:+.2f}" for x in arms))

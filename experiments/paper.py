@@ -25,7 +25,9 @@ v_deb 1.2e-3, v_base 1.5e-3, w_deb 4.9e-3, w_base 4.9e-4, paper ratio 1.39. This
 is the shipped policy (checkpoints/paper, its best/).
 Tried since (2026-12-15, one H100, 180 iterations = 70.8 M steps, k = 8 broad phase; each
 run's record is under results/training/): with qdot encoded, best ratio 2.57; without,
-2.49. Neither beat the shipped run.
+2.49; with rsl_rl's 4 minibatches x 5 epochs and k = 8 over the full 102 M steps
+(experiments/paper_rsl.py), 2.77 (three residuals below the paper's, w_base nine times it).
+None beat the shipped run.
 """
 
 from ml_collections import config_dict

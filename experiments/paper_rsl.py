@@ -1,17 +1,18 @@
-"""Candidate for the next GPU run: paper with rsl_rl's update structure and the k = 8 broad phase.
+"""The paper experiment with rsl_rl's update structure and the k = 8 broad phase.
 
-Not yet trained (2026-12-15: of twelve requests one machine started, and it was taken back
-before the job finished). rsl_rl, which the paper ran, takes 4 minibatches x 5 epochs = 20
-Adam steps per iteration; `paper` keeps the paper's minibatch size (1024 envs x 24 steps) and
-so takes 16 x 5 = 80. Here: 4 minibatches of 4096 envs x 24 steps, 20 steps per iteration,
-each on a four times larger (less noisy) minibatch; everything else as `paper`.
-What is known before it runs: in all four `paper` runs the adaptive rate sat at its floor
-(1e-5) from 10-30 M env steps on, with the KL inside the schedule's dead band; from the
-shipped policy, experiments/kl_probe.py measures a KL per iteration of 0.016-0.017 at 1e-5
-with 16 minibatches and 0.011-0.014 with 4 (results/kl_probe.json), so the rate will likely
-stay near 1e-5 here too. The shipped policy's arm command at rest, the same vector in each of
-the protocol's first three episodes, leaves most of its w_deb residual (experiments/arm_hold.py).
-It wins if its 1000-episode replay beats the shipped paper ratio, 1.39.
+rsl_rl, which the paper ran, takes 4 minibatches x 5 epochs = 20 Adam steps per iteration;
+`paper` keeps the paper's minibatch size (1024 envs x 24 steps) and so takes 16 x 5 = 80.
+Here: 4 minibatches of 4096 envs x 24 steps, 20 steps per iteration, each on a four times
+larger minibatch; everything else as `paper`.
+Trained once (one H100, 2026-12-15, commit 7ab50bf, results/training/2026-12-15-rsl-k8):
+102 M env steps, 454k env steps/s in steady epochs, last evaluation 366 s after the start.
+The adaptive rate stayed at 1.7e-5 to 1.2e-4 (not at the 1e-5 floor) and the run was still
+improving at its end, whose checkpoint scored best. Its 1000-episode replay: v_deb 8.6e-4,
+v_base 1.18e-3, w_deb 1.12e-3 (all three below the paper's and the shipped policy's), but
+w_base 9.95e-3, nine times the paper's: paper ratio 2.77 against the shipped 1.39, so it is
+not shipped. It keeps the base turning while its arms hold the target still, and ends at
+the same angular momentum, |L| 0.51 kg m^2/s, from any start (experiments/arm_hold.py: with
+its arm commands zeroed, both bodies end near 4e-2 rad/s).
 """
 
 from ml_collections import config_dict

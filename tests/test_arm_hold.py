@@ -24,6 +24,9 @@ def test_zero_policy_row_is_its_own_arm_hold_and_terms_add_up():
   terms = sum(v for k, v in row.items() if k.startswith("return/"))
   np.testing.assert_allclose(row["return"], terms, rtol=1e-9)
   assert all(0.0 < row[k] < 1.0 for k in ("v_deb", "v_base", "w_deb", "w_base"))
+  # no wrench: the coupled system keeps its angular momentum
+  assert row["|L0|"] > 0.01
+  np.testing.assert_allclose(row["|L_final|"], row["|L0|"], rtol=1e-3)
 
 
 def test_missing_checkpoint_is_one_line_and_exit_2(tmp_path, capsys):

@@ -354,6 +354,14 @@ def _pm(s, fmt=".2e"):
   return f"{s['mean']:{fmt}} +/- {s['std']:{fmt}}"
 
 
+def _momentum_line(res):
+  """Momentum of the coupled system at the start -> at the end (means over stable episodes)."""
+  start, end = res["initial_momentum"], res["final_momentum"]
+  return (f"  system momentum, start -> end: |p| {start['linear_kgm_s']['mean']:.3g} -> "
+          f"{_pm(end['linear_kgm_s'], '.3g')} kg m/s, |L| {start['angular_kgm2_s']['mean']:.3g} "
+          f"-> {_pm(end['angular_kgm2_s'], '.3g')} kg m^2/s")
+
+
 def report_lines(res):
   """The paper's table side by side with this policy's figures, then the other figures."""
   n, nst = res["episodes"], res["episodes"] - res["unstable"]
@@ -377,6 +385,7 @@ def report_lines(res):
       f"  wheel impulse int|tau|dt: {_pm(res['impulse']['wheel_Nms'], '.3g')} N m s = "
       f"{_pm(ir['wheel'], '.3g')} x |L0| (median {ir['wheel']['median']:.3g})",
       f"  arm joint work int sum|tau qdot|dt: {_pm(res['arm_work_J'], '.3g')} J",
+      _momentum_line(res),
       f"  collisions: {res['collisions']['pair_steps']} pair-steps in "
       f"{res['collisions']['episodes']} episodes; unstable episodes: {res['unstable']}",
       f"  wall time: {res['wall_s']:.1f} s ({res['episodes_wall_s']:.1f} s for the episodes, "
@@ -406,6 +415,8 @@ DEFINITIONS = {
                      "subtree_linvel / subtree_angmom of the world body). |p0| is a strict "
                      "floor for the thrust; thrust at the base CoM also changes L, so |L0| "
                      "bounds the wheels only where the thrust's moment is small",
+    "final_momentum": "|p| and |L| of the coupled system (as p0, L0) after the last step: "
+                      "what the controls left, whichever body carries it",
     "arm_work_J": "int sum_j |tau_j qdot_j| dt over the 14 arm joints, at the physics rate",
     "collisions": "pair-steps: sum over policy steps of the counted pairs in penetration",
     "unstable": "episodes stopped on a non-finite or implausibly fast state",

@@ -50,11 +50,14 @@ def episode_summary(ep, policy_dt, threshold=THRESHOLD):
   thrust = impulse(ep["wrench"][:, 0:3], policy_dt)
   wheel = impulse(ep["wrench"][:, 3:6], policy_dt)
   p0, l0 = float(np.linalg.norm(ep["p0"])), float(np.linalg.norm(ep["L0"]))
+  # NaN for an unstable episode (replay leaves the final momentum NaN)
+  p1, l1 = float(np.linalg.norm(ep["p_final"])), float(np.linalg.norm(ep["L_final"]))
   s = {f"final_{k}": float(final[i]) for i, k in enumerate(RESIDUALS)}
   s.update({
       "success": bool(done and np.all(final < threshold)),
       "time_to_detumble": time_to_detumble(norms, ep["time"], threshold) if done else float("nan"),
       "thrust_impulse": thrust, "wheel_impulse": wheel, "p0": p0, "L0": l0,
+      "p_final": p1, "L_final": l1,
       "thrust_ratio": ratio(thrust, p0), "wheel_ratio": ratio(wheel, l0),
       "arm_work": float(np.nansum(ep["arm_work"])),
       "collisions": int(np.nansum(ep["collisions"])),
@@ -101,6 +104,9 @@ def summarize(cols, threshold=THRESHOLD):
                   "wheel_Nms": mean_std(pick("wheel_impulse"))},
       "initial_momentum": {"linear_kgm_s": mean_std(pick("p0")),
                            "angular_kgm2_s": mean_std(pick("L0"))},
+      # what detumbling leaves in the coupled system, whichever body carries it
+      "final_momentum": {"linear_kgm_s": mean_std(pick("p_final")),
+                         "angular_kgm2_s": mean_std(pick("L_final"))},
       "impulse_ratio": {"thrust": with_median(pick("thrust_ratio")),
                         "wheel": with_median(pick("wheel_ratio"))},
       "arm_work_J": mean_std(pick("arm_work")),

@@ -103,7 +103,10 @@ def hand_episode(final_norm, unstable=False):
   ep = {k: np.zeros((3, 3)) for k in metrics.RESIDUALS}
   ep["v_deb"][:, 0] = [0.01, 0.005, final_norm]
   ep.update(time=np.array([0.0, 0.02, 0.04]), wrench=np.array([[3.0, 4, 0, 0, 0, 1]] * 2),
-            p0=np.array([0.5, 0, 0]), L0=np.array([0, 0.2, 0]), arm_work=np.array([0.1, 0.3]),
+            p0=np.array([0.5, 0, 0]), L0=np.array([0, 0.2, 0]),
+            p_final=np.full(3, np.nan) if unstable else np.array([0.03, 0, 0.04]),
+            L_final=np.full(3, np.nan) if unstable else np.array([0, 0.01, 0]),
+            arm_work=np.array([0.1, 0.3]),
             collisions=np.array([0.0, 2.0]), reward=np.array([1.0, 2.0]),
             unstable=np.array([False, unstable]), steps=2)
   return ep
@@ -117,8 +120,10 @@ def test_episode_summary_by_hand():
   assert s["thrust_ratio"] == pytest.approx(0.2 / 0.5)
   assert s["wheel_impulse"] == pytest.approx(0.04) and s["wheel_ratio"] == pytest.approx(0.2)
   assert s["arm_work"] == pytest.approx(0.4) and s["collisions"] == 2 and s["return"] == 3.0
+  assert s["p_final"] == pytest.approx(0.05) and s["L_final"] == pytest.approx(0.01)  # |(.03, 0, .04)|
   bad = metrics.episode_summary(hand_episode(5e-4, unstable=True), 0.02)
   assert bad["unstable"] and not bad["success"] and math.isnan(bad["final_v_deb"])
+  assert math.isnan(bad["L_final"])
 
 
 def test_summarize_by_hand():
@@ -133,6 +138,7 @@ def test_summarize_by_hand():
   assert stats["time_to_detumble"] == {"mean": pytest.approx(0.04), "std": 0.0, "n": 1, "of": 2}
   assert stats["impulse_ratio"]["thrust"]["median"] == pytest.approx(0.4)
   assert stats["collisions"] == {"pair_steps": 6, "episodes": 3} and stats["unstable"] == 1
+  assert stats["final_momentum"]["linear_kgm_s"] == {"mean": pytest.approx(0.05), "std": 0.0, "n": 2}
 
 
 # --- the command -----------------------------------------------------------------------------
@@ -195,6 +201,11 @@ def test_nominal_zero_policy_without_checkpoint(tmp_path, capsys, monkeypatch):
   res = json.loads((tmp_path / "zero" / "eval.json").read_text())
   assert res["checkpoint"] is None and res["config_source"] == "experiments/paper.py"
   assert res["impulse"]["thrust_Ns"]["mean"] == 0.0
+  # no wrench, so the coupled system ends with the momentum it started with
+  for k in ("linear_kgm_s", "angular_kgm2_s"):
+    assert res["final_momentum"][k]["mean"] == pytest.approx(res["initial_momentum"][k]["mean"],
+                                                             rel=1e-3)
+  assert "system momentum, start -> end" in out
   ep = np.load(tmp_path / "zero" / "episodes.npz")
   assert np.all(ep["target_mass"] == 30.0)
 

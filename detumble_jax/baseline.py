@@ -35,12 +35,12 @@ noise asks for the same dead zone. The arms' posture term is a servo spring of k
 
 from typing import NamedTuple
 
-import mujoco
 import numpy as np
 
 from detumble_jax import model as model_lib
 from detumble_jax.arrays import xp_of
-from detumble_jax.control import N_JOINTS
+from detumble_jax.momentum import (base_frame_inertia, base_frame_momentum_map, combined_com,
+                                   keyframe_data)
 from detumble_jax.observe import decode_rates
 
 # --- default gains --------------------------------------------------------------------------
@@ -96,8 +96,6 @@ D_POSTURE = 0.0  # s (rad per rad/s), joint delta per joint rate: damping beyond
 JOINT_RATES = 1.0  # 1 uses the arm joint rates in the momentum map, 0 the rigid-body map
 RATE_DEADBAND = 5e-5  # rad/s, joint rates within it are taken as zero (soft dead zone)
 
-TOOL_SITES = ("left_tool", "right_tool")  # weld site1 of each grasp (on the grippers)
-N_RATES = 6 + N_JOINTS  # v_b, w_b, qdot
 
 
 class BaselineParams(NamedTuple):
@@ -118,93 +116,6 @@ class BaselineParams(NamedTuple):
   rate_deadband: object = RATE_DEADBAND
 
 
-def skew(r):
-  """The matrix [r]x with [r]x y = r x y."""
-  return np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
-
-
-def keyframe_data(mj_model):
-  """C MuJoCo data at the capture keyframe, kinematics computed."""
-  d = mujoco.MjData(mj_model)
-  mujoco.mj_resetDataKeyframe(mj_model, d, mj_model.key(model_lib.KEYFRAME).id)
-  mujoco.mj_forward(mj_model, d)
-  return d
-
-
-def body_jacobians(m, d, body):
-  """World-frame (3, nv) Jacobians of a body's CoM linear velocity and of its angular velocity."""
-  jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-  mujoco.mj_jacBodyCom(m, d, jacp, jacr, body)
-  return jacp, jacr
-
-
-def combined_com(m, d):
-  """Total mass (kg) and CoM (m, world) of every body."""
-  mass = m.body_mass[1:]
-  return mass.sum(), (mass[:, None] * d.xipos[1:]).sum(0) / mass.sum()
-
-
-def world_inertia(m, d, body):
-  """A body's inertia about its CoM in world axes (kg m^2)."""
-  rot = d.ximat[body].reshape(3, 3)
-  return rot @ np.diag(m.body_inertia[body]) @ rot.T
-
-
-def momentum_jacobian(m, d):
-  """(6, nv) world-frame [linear momentum; angular momentum about the combined CoM] from qvel."""
-  _, com = combined_com(m, d)
-  a = np.zeros((6, m.nv))
-  for b in range(1, m.nbody):
-    jacp, jacr = body_jacobians(m, d, b)
-    a[:3] += m.body_mass[b] * jacp
-    a[3:] += world_inertia(m, d, b) @ jacr + m.body_mass[b] * skew(d.xipos[b] - com) @ jacp
-  return a
-
-
-def composite_inertia(m, d):
-  """Inertia (kg m^2, world axes) of all bodies, frozen, about the combined CoM (parallel axis)."""
-  _, com = combined_com(m, d)
-  inertia = np.zeros((3, 3))
-  for b in range(1, m.nbody):
-    r = d.xipos[b] - com
-    inertia += world_inertia(m, d, b) + m.body_mass[b] * (r @ r * np.eye(3) - np.outer(r, r))
-  return inertia
-
-
-def site_twist_jacobian(m, d, site, point):
-  """(6, nv) world twist [velocity of `point` moving with the site's body; rate] from qvel."""
-  jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
-  sid = m.site(site).id
-  mujoco.mj_jacSite(m, d, jacp, jacr, sid)
-  return np.concatenate([jacp - skew(point - d.site_xpos[sid]) @ jacr, jacr])
-
-
-def rates_to_qvel(m, d, idx):
-  """(nv, 20) qvel from base-frame [v_b, w_b, qdot], the target carried rigidly by the grippers."""
-  rot = d.xmat[idx.base_body].reshape(3, 3)  # base to world
-  ipos = m.body_ipos[idx.base_body]
-  e = np.zeros((m.nv, N_RATES))
-  # free joint: world velocity of the body origin = R (v_b - w_b x ipos); body-frame rate = w_b
-  e[idx.base_qvel[:3], :3] = rot
-  e[idx.base_qvel[:3], 3:6] = rot @ skew(ipos)
-  e[idx.base_qvel[3:], 3:6] = np.eye(3)
-  e[idx.arm_qvel, 6:] = np.eye(N_JOINTS)
-  # target: the mean twist of both tool sites (each a rigid weld), at the target origin
-  origin = d.xpos[idx.target_body]
-  twist = sum(site_twist_jacobian(m, d, s, origin) for s in TOOL_SITES) / len(TOOL_SITES)
-  t_rot = d.xmat[idx.target_body].reshape(3, 3)
-  e[idx.target_qvel[:3]] = twist[:3] @ e
-  e[idx.target_qvel[3:]] = t_rot.T @ twist[3:] @ e  # free-joint rate is in the target frame
-  return e
-
-
-def base_frame_momentum_map(m, d, idx):
-  """(6, 20) base-frame [P; L_c] from base-frame [v_b, w_b, qdot] at the keyframe."""
-  rt = d.xmat[idx.base_body].reshape(3, 3).T
-  a = momentum_jacobian(m, d) @ rates_to_qvel(m, d, idx)
-  return np.concatenate([rt @ a[:3], rt @ a[3:]])
-
-
 def baseline_params(cfg, mj_model, **gains) -> BaselineParams:
   """The controller of a scene's capture keyframe; gains override the defaults by name."""
   idx = model_lib.scene_index(mj_model)
@@ -218,7 +129,7 @@ def baseline_params(cfg, mj_model, **gains) -> BaselineParams:
       # q - q_capture exactly, as the numpy form does (the posture gain amplifies it 100 times)
       q_capture=np.asarray(d.qpos[idx.arm_qpos], np.float32).astype(np.float64),
       total_mass=float(mass),
-      inertia_c=rt @ composite_inertia(mj_model, d) @ rt.T,
+      inertia_c=base_frame_inertia(mj_model, d, idx),
       f_max=float(cfg.platform.f_max), tau_max=float(cfg.platform.tau_max),
       dq_max=float(cfg.action.dq_max), **gains)
 

@@ -114,6 +114,10 @@ def default_config() -> config_dict.ConfigDict:
       # speeds, so r_wide is e^-1 at a speed of v_max (w_max) and near 1 at rest.
       sigma_v=1e-4,  # (m/s)^2
       sigma_w=2.5e-3,  # (rad/s)^2
+      # Not in the paper: the system's CoM velocity P / M and rigid-body rate I_c^-1 L_c,
+      # r_fine's square-root form (rewards.system_penalty); 0 keeps the paper's reward.
+      w_v_sys=0.0,
+      w_w_sys=0.0,
   ))
 
   c.termination = config_dict.ConfigDict(dict(
@@ -158,6 +162,8 @@ def validate(c: config_dict.ConfigDict) -> None:
       ("observation.qdot_scale", c.observation.qdot_scale > 0),
       ("reward.sigma_v", c.reward.sigma_v > 0),
       ("reward.sigma_w", c.reward.sigma_w > 0),
+      ("reward.w_v_sys", c.reward.w_v_sys <= 0),
+      ("reward.w_w_sys", c.reward.w_w_sys <= 0),
   ]
   for name, ok in checks:
     if not ok:

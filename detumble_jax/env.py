@@ -14,6 +14,7 @@ from detumble_jax import compat
 from detumble_jax import config as config_lib
 from detumble_jax import control, initial, model as model_lib, observe, rewards
 from detumble_jax.arrays import free_joint_qvel
+from detumble_jax.momentum import system_rate_map
 from detumble_jax.metrics import RESIDUALS
 
 compat.ensure_device_put_replicated()  # for Brax's ppo.train on jax >= 0.10
@@ -47,6 +48,7 @@ class DetumbleEnv(Env):
     self._nominal_inertia = model_lib.nominal_target_inertia(self._mj_model)
     self._nominal_ipos = np.array(self._mj_model.body_ipos[self._idx.target_body])
     self._base_com = model_lib.base_com(self._mj_model)
+    self._system_rate_map = system_rate_map(self._mj_model)
     self._pair_table = self._pair_lookup()
     self._broadphase_groups = model_lib.broadphase_groups(self._mj_model)
 
@@ -124,7 +126,8 @@ class DetumbleEnv(Env):
     a = jp.clip(action, -1.0, 1.0)
     n_collisions = self.count_collisions(data)
     terms = rewards.reward_terms(kin, data.actuator_force[idx.servo_actuators], a,
-                                 info["prev_action"], unit_wrench, n_collisions, cfg.reward)
+                                 info["prev_action"], unit_wrench, n_collisions, cfg.reward,
+                                 jp.asarray(self._system_rate_map, jp.float32))
     bad = observe.implausible(data.qpos, data.qvel, kin, idx, cfg.termination)
     rng, k_noise = jax.random.split(info["rng"])
     noise = jax.random.normal(k_noise, (6,))

@@ -19,6 +19,7 @@ import numpy as np
 
 from detumble_jax import control, initial, model as model_lib, observe, rewards
 from detumble_jax.arrays import free_joint_qvel
+from detumble_jax.momentum import system_rate_map
 
 # MuJoCo resets the data (and warns) on a non-finite or huge qpos/qvel/qacc or ctrl;
 # any of these in an episode marks it unstable, as a NaN state would in MJX.
@@ -73,6 +74,7 @@ class Replayer:
     self.nominal_inertia = model_lib.nominal_target_inertia(self.model)
     self.nominal_ipos = np.array(self.model.body_ipos[self.idx.target_body])
     self.base_com = model_lib.base_com(self.model)
+    self.system_rate_map = system_rate_map(self.model)
     self.policy_dt = self.cfg.timing.physics_dt * self.cfg.timing.substeps
 
   def draw(self, u, level=1.0):
@@ -208,7 +210,8 @@ def _loop(rp, draw, policy, noise, steps, rec):
     a = np.clip(action, -1.0, 1.0)
     n_col = model_lib.colliding_pairs_cpu(m, d)
     tau = np.array(d.actuator_force[servo])
-    terms = rewards.reward_terms(kin, tau, a, prev_action, unit_wrench, n_col, cfg.reward)
+    terms = rewards.reward_terms(kin, tau, a, prev_action, unit_wrench, n_col, cfg.reward,
+                                 rp.system_rate_map)
     bad = sim_bad or bool(observe.implausible(d.qpos, d.qvel, kin, idx, cfg.termination))
     obs = observe.sanitize(observe.observation(kin, base_twist, noise[k + 1], a, cfg))
     reward = 0.0 if bad else float(rewards.total_reward(terms))

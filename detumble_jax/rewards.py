@@ -10,7 +10,8 @@ since in newtons the thruster term alone would outweigh the whole detumble rewar
 
 from detumble_jax.arrays import xp_of
 
-TERMS = ("wide", "fine", "qvel", "torque", "jitter", "arms", "thrust", "wheel", "collision")
+TERMS = ("wide", "fine", "qvel", "torque", "jitter", "arms", "thrust", "wheel", "collision",
+         "system")
 
 
 def _sq(x):
@@ -30,6 +31,29 @@ def detumble_fine(v_b, w_b, v_deb, w_deb, w_v_fine, w_w_fine):
   xp = xp_of(v_b, w_b, v_deb, w_deb)
   root = lambda x: xp.sum(xp.sqrt(xp.abs(x)))
   return w_v_fine * (root(v_b) + root(v_deb)) + w_w_fine * (root(w_b) + root(w_deb))
+
+
+def system_rates(kin, rate_map):
+  """(v_c m/s, w_c rad/s), base frame: the coupled system's P / M and I_c^-1 L_c.
+
+  rate_map (6, 20) is the capture keyframe's, nominal target (baseline.system_rate_map):
+  exact at rest, where both are zero, and a first-order estimate while the arms move.
+  """
+  xp = xp_of(kin.v_base, kin.qdot, rate_map)
+  rt = kin.rot_base.T  # world -> base frame
+  h = xp.asarray(rate_map) @ xp.concatenate([rt @ kin.v_base, rt @ kin.w_base, kin.qdot])
+  return h[:3], h[3:]
+
+
+def system_penalty(v_c, w_c, w_v_sys, w_w_sys):
+  """w_v,sys sum |v_c|^0.5 + w_w,sys sum |w_c|^0.5: r_fine's form on the system's rates.
+
+  Not in the paper (weights 0 by default). Only the thrusters and wheels change the
+  system's momentum, so this term speaks to them alone, where the body rates of r_wide and
+  r_fine can also be lowered by the arms holding the target against a turning base.
+  """
+  xp = xp_of(v_c, w_c)
+  return w_v_sys * xp.sum(xp.sqrt(xp.abs(v_c))) + w_w_sys * xp.sum(xp.sqrt(xp.abs(w_c)))
 
 
 def joint_velocity_penalty(qdot, w_qvel):
@@ -67,8 +91,9 @@ def collision_penalty(n_collisions, w_collision):
   return w_collision * n_collisions
 
 
-def reward_terms(kin, tau, action, prev_action, unit_wrench, n_collisions, rw):
+def reward_terms(kin, tau, action, prev_action, unit_wrench, n_collisions, rw, rate_map):
   """All terms by name (see TERMS); action is the clipped 20-vector, rw the reward config."""
+  v_c, w_c = system_rates(kin, rate_map)
   return {
       "wide": detumble_wide(kin.v_base, kin.w_base, kin.v_deb, kin.w_deb,
                             rw.w_v, rw.w_w, rw.sigma_v, rw.sigma_w),
@@ -81,6 +106,7 @@ def reward_terms(kin, tau, action, prev_action, unit_wrench, n_collisions, rw):
       "thrust": thrust_energy(unit_wrench, rw.w_thrust),
       "wheel": wheel_energy(unit_wrench, rw.w_wheel),
       "collision": collision_penalty(n_collisions, rw.w_collision),
+      "system": system_penalty(v_c, w_c, rw.w_v_sys, rw.w_w_sys),
   }
 
 

@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from detumble_jax import baseline, observe
+from detumble_jax import baseline, momentum, observe
 from detumble_jax.env import RESIDUALS
 
 N_EPISODES = 4  # per policy; the baseline and the zero policy share one batch of 8
@@ -81,7 +81,7 @@ def test_rigid_block_of_the_momentum_map_is_the_composite_body(params):
   a = params.momentum_map[:, :6]
   m, r = params.total_mass, params.r_c
   np.testing.assert_allclose(a[:3, :3], m * np.eye(3), rtol=1e-9)
-  np.testing.assert_allclose(a[:3, 3:], -m * baseline.skew(r), atol=1e-9)
+  np.testing.assert_allclose(a[:3, 3:], -m * momentum.skew(r), atol=1e-9)
   np.testing.assert_allclose(a[3:, :3], 0.0, atol=1e-9)
   np.testing.assert_allclose(a[3:, 3:], params.inertia_c, atol=1e-9)
   assert m == pytest.approx(348.1758)  # base 300 kg, arms 2 x 9.09 kg, target 30 kg

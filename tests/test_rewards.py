@@ -30,7 +30,11 @@ EXPECTED = {
     "thrust": -0.25 * (0.04 + 0.16),  # -0.05
     "wheel": -0.25 * 1.0,  # -0.25
     "collision": -100.0 * 2,
+    "system": 0.0,  # weights 0 by default (not in the paper)
 }
+# A system-rate map that reads the base's own (v_b, w_b) and ignores qdot: the rigid case
+# at the combined CoM (base frame = world here, rot_base = I).
+RIGID_MAP = [[1.0 if j == i else 0.0 for j in range(20)] for i in range(6)]
 
 
 def terms_for(xp):
@@ -38,7 +42,7 @@ def terms_for(xp):
                    xp.eye(3))
   arr = lambda x: xp.asarray(x, dtype=xp.float32)
   return rewards.reward_terms(kin, arr(TAU), arr(ACTION), arr(PREV), arr(UNIT_WRENCH),
-                              arr(N_C), default_config().reward)
+                              arr(N_C), default_config().reward, arr(RIGID_MAP))
 
 
 @pytest.mark.parametrize("xp", [np, jp], ids=["numpy", "jax"])
@@ -48,6 +52,19 @@ def test_terms_match_hand_arithmetic(xp):
   for name, want in EXPECTED.items():
     assert float(terms[name]) == pytest.approx(want, rel=1e-5, abs=1e-7), name
   assert float(rewards.total_reward(terms)) == pytest.approx(-197.0712193102, rel=1e-6)
+
+
+@pytest.mark.parametrize("xp", [np, jp], ids=["numpy", "jax"])
+def test_system_term_matches_hand_arithmetic(xp):
+  """r_fine's roots on the system's rates: here the base's, through the rigid map."""
+  kin = Kinematics(*(xp.asarray(x, dtype=xp.float32) for x in (V_B, W_B, V_DEB, W_DEB, [0.0] * 14, QDOT)),
+                   xp.eye(3))
+  v_c, w_c = rewards.system_rates(kin, xp.asarray(RIGID_MAP, dtype=xp.float32))
+  np.testing.assert_allclose(np.asarray(v_c), V_B, atol=1e-7)
+  np.testing.assert_allclose(np.asarray(w_c), W_B, atol=1e-7)
+  # -0.5 (sqrt .003 + sqrt .004) - 0.25 sqrt .05
+  want = -0.5 * (0.0547722558 + 0.0632455532) - 0.25 * 0.2236067977
+  assert float(rewards.system_penalty(v_c, w_c, -0.5, -0.25)) == pytest.approx(want, rel=1e-5)
 
 
 def test_wide_kernel_is_maximal_at_rest():

@@ -40,7 +40,8 @@ def tree_to_params(tree):
   count = types.UInt64(hi=jp.asarray(n["count_hi"], jp.uint32), lo=jp.asarray(n["count_lo"], jp.uint32))
   norm = running_statistics.RunningStatisticsState(
       mean=jp.asarray(n["mean"]), std=jp.asarray(n["std"]),
-      count=count, summed_variance=jp.asarray(n["summed_variance"]))
+      count=count, summed_variance=jp.asarray(n["summed_variance"]),
+      std_eps=np.float32(0.0))  # Brax's default, typed as training strips it (no recompile)
   return norm, tree["policy"], tree["value"]
 
 

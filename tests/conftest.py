@@ -27,18 +27,29 @@ def env():
   return detumble_jax.DetumbleEnv()
 
 
+def committed(fn):
+  """fn with every argument committed to the device, so that jit compiles it once per shape.
+
+  jit compiles again for each new mix of committed and uncommitted arguments: a state made
+  eagerly or by another jit, then the state that the step itself returns, would cost two.
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+  device = jax.devices()[0]
+  return lambda *args: fn(*jax.device_put(args, device))
+
+
 @pytest.fixture(scope="session")
 def step(env):
   """jit(env.step), compiled once for every test module."""
   import jax  # pylint: disable=import-outside-toplevel
-  return jax.jit(env.step)
+  return committed(jax.jit(env.step))
 
 
 @pytest.fixture(scope="session")
 def vstep(env):
   """jit(vmap(env.step)), compiled once per batch size for every test module."""
   import jax  # pylint: disable=import-outside-toplevel
-  return jax.jit(jax.vmap(env.step))
+  return committed(jax.jit(jax.vmap(env.step)))
 
 
 @pytest.fixture(scope="session")

@@ -42,9 +42,9 @@ def default_config() -> config_dict.ConfigDict:
       ls_iterations=8,  # line-search iterations per Newton iteration (max)
       # MJX broad phase: per geom-type group of contact pairs, run the narrow phase only on
       # the k pairs whose bounding spheres are nearest (-1: all 51 pairs). C MuJoCo ignores
-      # it and tests every pair. BROADPHASE_PAIRS is the k checked to drop no contact (and
-      # none dropped in two H100 runs with it); -1 stays the default because the shipped
-      # policy was trained with it, so that `make train` reproduces that run (README, Benchmark).
+      # it and tests every pair. BROADPHASE_PAIRS is the k checked to drop no contact (none
+      # dropped in four H100 runs with it); the paper experiment sets it (README, Benchmark),
+      # -1 stays the env's default, exact like C MuJoCo.
       max_geom_pairs=-1,
   ))
 

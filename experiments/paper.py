@@ -7,37 +7,35 @@ then runs 5 epochs of 4 minibatches. In Brax's terms, with the paper's 4096 envs
   num_timesteps = 2000 x 98,304 = 196.6 M env steps; num_updates_per_batch = 5.
 What we run (faster on one H100, same minibatch size of 1024 x 24 samples):
   16384 envs, batch_size 1024 x 16 minibatches = one 24-step unroll per env per
-  iteration = 393,216 env steps; 260 iterations = 102 M env steps, 5 epochs each
-  (20,800 minibatch updates against the paper's 40,000). Both 260-iteration H100 runs'
-  best evaluations came at or after the curriculum's end (70 %), the second's at 71.6 M.
-  The paper's own mapping: `--set ppo.num_envs=4096 --set ppo.batch_size=1024
-  --set ppo.num_minibatches=4 --set ppo.num_timesteps=196608000`.
+  iteration = 393,216 env steps; 180 iterations = 70.8 M env steps, 5 epochs each
+  (14,400 minibatch updates against the paper's 40,000). The paper's own mapping:
+  `--set ppo.num_envs=4096 --set ppo.batch_size=1024 --set ppo.num_minibatches=4
+  --set ppo.num_timesteps=196608000`.
 
 Tuned where the paper is silent (first H100 run, 2026-12-14: lr 3e-4 fixed gave
 KL 0.044 per update and a drifting deterministic policy): rsl_rl's adaptive-KL
 learning rate (1e-3 start, desired KL 0.01), entropy 1e-3. The exploration noise is Brax's
 tanh_normal one: a state-dependent std, softplus of the policy MLP's second half + 0.001,
-0.7 on average at initialisation. (Every run up to 2026-12-15 also set network.init_noise_std
-= 0.5, meant to halve the arms' initial shaking; Brax reads it only for its 'normal'
-distribution, so it never had an effect, and it is gone from the config.)
-Second H100 run (102 M steps, asinh-encoded body rates, linear qdot): best evaluation
-v_deb 1.2e-3, v_base 1.5e-3, w_deb 4.9e-3, w_base 4.9e-4, paper ratio 1.39. This second run
-is the shipped policy (checkpoints/paper, its best/).
-Tried since (2026-12-15, one H100, 180 iterations = 70.8 M steps, k = 8 broad phase; each
-run's record is under results/training/): with qdot encoded, best ratio 2.57; without,
-2.49; with rsl_rl's 4 minibatches x 5 epochs and k = 8 over the full 102 M steps
-(experiments/paper_rsl.py), 2.77 (three residuals below the paper's, w_base nine times it).
-None beat the shipped run.
+0.7 on average at initialisation.
+Beyond the paper, two settings of the shipped run (2026-12-15, one H100, commit ba78227):
+  - the reward's system term at -0.5, r_fine's weight (rewards.system_penalty): the
+    coupled system's P / M and I_c^-1 L_c. The same run without it (k = 8, 180 iterations,
+    results/training/2026-12-15-k8-180it) ended at paper ratio 2.49, w_base 6.4e-3; with
+    it, 0.71 (1000-episode replays), the system's end momentum |p| 0.15, |L| 0.07 kg m^2/s;
+  - the MJX broad phase at k = 8 pairs per group (config.BROADPHASE_PAIRS), 1.15x the
+    throughput of all 51 pairs; no contact pair dropped in any evaluation of four runs.
+Every H100 run and what it changed: README, Training runs; their records: results/training/.
 """
 
 from ml_collections import config_dict
 
-from detumble_jax.config import default_config
+from detumble_jax.config import BROADPHASE_PAIRS, default_config
 
 NUM_ENVS = 16384
 UNROLL = 24
 MINIBATCHES = 16
-ITERATIONS = 260
+ITERATIONS = 180
+SYSTEM_WEIGHT = -0.5  # the system term, at r_fine's weight (w_v_fine, w_w_fine)
 
 
 def config() -> config_dict.ConfigDict:
@@ -46,6 +44,8 @@ def config() -> config_dict.ConfigDict:
   c.name = "paper"
   c.env = default_config()
   c.env.curriculum.fixed_level = -1.0  # the curriculum of section III-A
+  c.env.solver.max_geom_pairs = BROADPHASE_PAIRS
+  c.env.reward.w_v_sys = c.env.reward.w_w_sys = SYSTEM_WEIGHT
   c.network = config_dict.ConfigDict(dict(
       policy_hidden=(256, 256, 256), value_hidden=(256, 256, 256), activation="tanh"))
   c.ppo = config_dict.ConfigDict(dict(

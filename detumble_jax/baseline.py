@@ -97,7 +97,6 @@ JOINT_RATES = 1.0  # 1 uses the arm joint rates in the momentum map, 0 the rigid
 RATE_DEADBAND = 5e-5  # rad/s, joint rates within it are taken as zero (soft dead zone)
 
 
-
 class BaselineParams(NamedTuple):
   """The controller's model and gains (numpy arrays and floats, or their jax forms)."""
   momentum_map: object  # (6, 20): [P (N s); L about the combined CoM (N m s)] from [v_b, w_b, qdot]

@@ -1,4 +1,4 @@
-"""The reward of eq. (1)-(3) and the safety term, one pure function per term.
+"""The reward of eq. (1)-(3), the safety term and the system term, one pure function per term.
 
 Every function takes numpy or jax.numpy arrays. Velocities are true (noise-free),
 world frame, at the CoM: m/s and rad/s. Weights carry their sign (Table II).
@@ -6,6 +6,7 @@ Squared norms are used for the regularisation and energy sums (Isaac Lab's
 joint_vel_l2 / joint_torques_l2 / action_rate_l2 convention, which the paper's
 weights were tuned with); the energy terms use the normalised commands (unit range),
 since in newtons the thruster term alone would outweigh the whole detumble reward.
+The system term (system_penalty) is not in the paper; config.py's default weights are 0.
 """
 
 from detumble_jax.arrays import xp_of
@@ -36,7 +37,7 @@ def detumble_fine(v_b, w_b, v_deb, w_deb, w_v_fine, w_w_fine):
 def system_rates(kin, rate_map):
   """(v_c m/s, w_c rad/s), base frame: the coupled system's P / M and I_c^-1 L_c.
 
-  rate_map (6, 20) is the capture keyframe's, nominal target (baseline.system_rate_map):
+  rate_map (6, 20) is the capture keyframe's, nominal target (momentum.system_rate_map):
   exact at rest, where both are zero, and a first-order estimate while the arms move.
   """
   xp = xp_of(kin.v_base, kin.qdot, rate_map)

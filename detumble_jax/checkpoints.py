@@ -16,6 +16,9 @@ CKPT_DIR = "checkpoints"
 # <run>/best/ holds the checkpoint whose evaluation scored best (metrics.paper_ratio) and a
 # copy of config.json: a checkpoint directory of its own, for eval --checkpoint <run>/best.
 BEST_DIR = "best"
+# Brax's observation normaliser std_eps (its default, 0), float32 in training and restore
+# alike: a weak-typed Python float in the first evaluation would make later ones recompile.
+NORMALIZER_STD_EPS = np.float32(0.0)
 
 
 class CheckpointError(ValueError):
@@ -41,7 +44,7 @@ def tree_to_params(tree):
   norm = running_statistics.RunningStatisticsState(
       mean=jp.asarray(n["mean"]), std=jp.asarray(n["std"]),
       count=count, summed_variance=jp.asarray(n["summed_variance"]),
-      std_eps=np.float32(0.0))  # Brax's default, typed as training strips it (no recompile)
+      std_eps=NORMALIZER_STD_EPS)
   return norm, tree["policy"], tree["value"]
 
 

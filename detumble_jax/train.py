@@ -60,11 +60,9 @@ def ppo_train_args(cfg) -> dict:
   """ppo.train's env, wrapper, networks and ppo values; callers add the budget and evals."""
   from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
   from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
-  import numpy as np  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
   ppo = {k: v for k, v in cfg.ppo.items() if k not in ("num_timesteps", "num_evals")}
-  # float32, not Brax's Python float: a weak-typed std_eps in the first evaluation's
-  # normaliser would make every later evaluation (stripped of weak types) compile again
-  ppo["normalize_observations_std_eps"] = np.float32(ppo.get("normalize_observations_std_eps", 0.0))
+  ppo["normalize_observations_std_eps"] = checkpoints.NORMALIZER_STD_EPS
   return dict(environment=DetumbleEnv(cfg.env), episode_length=cfg.env.timing.episode_steps,
               wrap_env_fn=wrap_for_training, network_factory=network_factory(cfg.network), **ppo)
 

@@ -37,9 +37,14 @@ EXPECTED = {
 RIGID_MAP = [[1.0 if j == i else 0.0 for j in range(20)] for i in range(6)]
 
 
+def worked_kinematics(xp):
+  """The worked state as float32 Kinematics, base frame = world."""
+  vectors = (V_B, W_B, V_DEB, W_DEB, [0.0] * 14, QDOT)
+  return Kinematics(*(xp.asarray(x, dtype=xp.float32) for x in vectors), xp.eye(3))
+
+
 def terms_for(xp):
-  kin = Kinematics(*(xp.asarray(x, dtype=xp.float32) for x in (V_B, W_B, V_DEB, W_DEB, [0.0] * 14, QDOT)),
-                   xp.eye(3))
+  kin = worked_kinematics(xp)
   arr = lambda x: xp.asarray(x, dtype=xp.float32)
   return rewards.reward_terms(kin, arr(TAU), arr(ACTION), arr(PREV), arr(UNIT_WRENCH),
                               arr(N_C), default_config().reward, arr(RIGID_MAP))
@@ -57,8 +62,7 @@ def test_terms_match_hand_arithmetic(xp):
 @pytest.mark.parametrize("xp", [np, jp], ids=["numpy", "jax"])
 def test_system_term_matches_hand_arithmetic(xp):
   """r_fine's roots on the system's rates: here the base's, through the rigid map."""
-  kin = Kinematics(*(xp.asarray(x, dtype=xp.float32) for x in (V_B, W_B, V_DEB, W_DEB, [0.0] * 14, QDOT)),
-                   xp.eye(3))
+  kin = worked_kinematics(xp)
   v_c, w_c = rewards.system_rates(kin, xp.asarray(RIGID_MAP, dtype=xp.float32))
   np.testing.assert_allclose(np.asarray(v_c), V_B, atol=1e-7)
   np.testing.assert_allclose(np.asarray(w_c), W_B, atol=1e-7)

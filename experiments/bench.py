@@ -94,9 +94,10 @@ def main(argv=None) -> int:
   p.add_argument("--out", default="bench")
   p.add_argument("--tag", default="", help="suffix of the JSON file name (a variant's name)")
   args = p.parse_args(argv)
+  from detumble_jax import experiment, train  # pylint: disable=import-outside-toplevel
+  xla_flags = train.enable_triton_gemm()
   import jax  # pylint: disable=import-outside-toplevel
   import detumble_jax  # pylint: disable=import-outside-toplevel
-  from detumble_jax import experiment, train  # pylint: disable=import-outside-toplevel
   train.enable_compile_cache()
   dev = jax.devices()[0]
   cfg = experiment.load("paper")
@@ -105,7 +106,7 @@ def main(argv=None) -> int:
   env = detumble_jax.DetumbleEnv(cfg.env)
   result = {"device": dev.device_kind, "platform": dev.platform, "device_count": jax.device_count(),
             "commit": commit(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-            "jax": jax.__version__, "overrides": list(args.overrides), "physics": [], "ppo": []}
+            "jax": jax.__version__, "xla_flags": xla_flags, "overrides": list(args.overrides), "physics": [], "ppo": []}
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   tag = f"-{args.tag}" if args.tag else ""

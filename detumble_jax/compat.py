@@ -4,8 +4,14 @@ Brax 0.14.2's ppo.train calls `jax.device_put_replicated`, which jax removed in 
 (it lives on as `jax._src.api.device_put_replicated` in 0.10/0.11, the GPU image's jax).
 """
 
+import contextlib
+
 import jax
 from jax import numpy as jp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+import numpy as np
+
+PMAP_AXIS = "i"  # the axis name of Brax's pmaps (brax.training.agents.ppo.train)
 
 
 def _replicate(x, devices):
@@ -30,3 +36,25 @@ def ensure_device_put_replicated() -> str:
     source = "fallback"
   jax.device_put_replicated = device_put_replicated
   return source
+
+
+def device_put_replicated_on_pmap_axis(tree, devices):
+  """jax.device_put_replicated onto a mesh whose axis has the name of Brax's pmap axis.
+
+  jax >= 0.9 runs pmap as jit on a mesh of that name and compiles again for an input on a
+  mesh of another name, as jax's own device_put_replicated makes: Brax's training epoch
+  would compile twice, for its first call and for the later ones.
+  """
+  sharding = NamedSharding(Mesh(np.array(devices), (PMAP_AXIS,)), PartitionSpec(PMAP_AXIS))
+  return jax.tree.map(lambda x: jax.device_put(_replicate(x, devices), sharding), tree)
+
+
+@contextlib.contextmanager
+def replicated_on_pmap_axis():
+  """Within: jax.device_put_replicated is device_put_replicated_on_pmap_axis."""
+  saved = jax.device_put_replicated
+  jax.device_put_replicated = device_put_replicated_on_pmap_axis
+  try:
+    yield
+  finally:
+    jax.device_put_replicated = saved

@@ -234,7 +234,7 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
   """ppo.train on DetumbleEnv with the fresh-reset wrapper; writes the curve at the end."""
   enable_compile_cache()
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
-  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints, compat  # pylint: disable=import-outside-toplevel
   from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
 
   p = cfg.ppo
@@ -243,12 +243,13 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
   interval = p.num_timesteps / max(p.num_evals - 1, 1)
   num_evals = max(2, math.ceil(remaining / interval) + 1)
   recorder = Recorder(cfg, run_dir, done_before, quiet)
-  ppo.train(
-      eval_env=DetumbleEnv(eval_cfg), num_timesteps=remaining, num_evals=num_evals,
-      restore_params=None if restore is None else checkpoints.tree_to_params(restore),
-      progress_fn=recorder.progress, policy_params_fn=recorder.save,
-      log_training_metrics=cfg.run.get("log_training_metrics", True),
-      training_metrics_steps=int(interval), **ppo_train_args(cfg))
+  with compat.replicated_on_pmap_axis():  # the training epoch compiles once, not twice
+    ppo.train(
+        eval_env=DetumbleEnv(eval_cfg), num_timesteps=remaining, num_evals=num_evals,
+        restore_params=None if restore is None else checkpoints.tree_to_params(restore),
+        progress_fn=recorder.progress, policy_params_fn=recorder.save,
+        log_training_metrics=cfg.run.get("log_training_metrics", True),
+        training_metrics_steps=int(interval), **ppo_train_args(cfg))
   try:
     from detumble_jax import plots  # pylint: disable=import-outside-toplevel
     plots.training_curve(run_dir / "metrics.jsonl", run_dir / "training_curve.png")

@@ -59,7 +59,7 @@ def bench_physics(env, num_envs: int, steps: int) -> dict:
 def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
   """End-to-end PPO env-steps/s (steady epochs) and time to the first training step."""
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
-  from detumble_jax import experiment, train  # pylint: disable=import-outside-toplevel
+  from detumble_jax import compat, experiment, train  # pylint: disable=import-outside-toplevel
 
   cfg = experiment.load("paper")
   p = cfg.ppo
@@ -71,10 +71,11 @@ def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
   train.schedule(cfg, 0)
   stamps = []
   t0 = time.time()
-  ppo.train(num_timesteps=p.num_timesteps, num_evals=iterations + 1, run_evals=False,
-            log_training_metrics=False,
-            progress_fn=lambda step, m: stamps.append((time.time() - t0, step, dict(m))),
-            **train.ppo_train_args(cfg))
+  with compat.replicated_on_pmap_axis():  # as train.train_with_brax runs it
+    ppo.train(num_timesteps=p.num_timesteps, num_evals=iterations + 1, run_evals=False,
+              log_training_metrics=False,
+              progress_fn=lambda step, m: stamps.append((time.time() - t0, step, dict(m))),
+              **train.ppo_train_args(cfg))
   sps = [float(m["training/sps"]) for _, _, m in stamps if "training/sps" in m]
   steady = sps[len(sps) // 2:]  # the first epochs still compile (and recompile once)
   return {"num_envs": num_envs, "iterations": iterations, "env_steps_per_iteration": per_iter,

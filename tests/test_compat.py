@@ -29,3 +29,17 @@ def test_fallback_stacks_one_copy_per_device():
   out = compat.device_put_replicated_fallback({"w": np.ones((2, 2)), "b": 3.0}, devices)
   assert out["w"].shape == (2, 2, 2) and out["b"].shape == (2,)
   np.testing.assert_array_equal(out["w"][1], np.ones((2, 2)))
+
+
+def test_replicated_on_pmap_axis_names_the_mesh_and_is_undone():
+  saved = jax.device_put_replicated
+  with compat.replicated_on_pmap_axis():
+    out = jax.device_put_replicated({"w": np.arange(4.0)}, jax.local_devices())
+  assert jax.device_put_replicated is saved
+  assert out["w"].sharding.mesh.axis_names == (compat.PMAP_AXIS,)
+  np.testing.assert_array_equal(out["w"], np.arange(4.0)[None].repeat(len(jax.local_devices()), 0))
+
+
+def test_pmap_axis_is_brax_ppo_s():
+  from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
+  assert compat.PMAP_AXIS == ppo._PMAP_AXIS_NAME  # pylint: disable=protected-access

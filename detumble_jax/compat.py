@@ -49,12 +49,36 @@ def device_put_replicated_on_pmap_axis(tree, devices):
   return jax.tree.map(lambda x: jax.device_put(_replicate(x, devices), sharding), tree)
 
 
+def committed_evaluator(evaluator_cls):
+  """A subclass of Brax's Evaluator whose first eval state is committed to the device.
+
+  Brax's Evaluator keeps the state its last evaluation returned, committed to the device by
+  the (committed) policy params it ran with; its first state, from a reset on uncommitted
+  keys, is not: the evaluation program would compile twice, for the first call and the rest.
+  """
+
+  class CommittedEvaluator(evaluator_cls):
+
+    def __init__(self, *args, **kwargs):
+      super().__init__(*args, **kwargs)
+      self._eval_state_to_donate = jax.device_put(self._eval_state_to_donate,
+                                                  jax.local_devices()[0])
+
+  return CommittedEvaluator
+
+
 @contextlib.contextmanager
-def replicated_on_pmap_axis():
-  """Within: jax.device_put_replicated is device_put_replicated_on_pmap_axis."""
-  saved = jax.device_put_replicated
+def compile_once():
+  """Within: Brax's ppo.train compiles its training epoch and its evaluation once each.
+
+  jax.device_put_replicated is device_put_replicated_on_pmap_axis, and brax's
+  acting.Evaluator commits its first state.
+  """
+  from brax.training import acting  # pylint: disable=import-outside-toplevel
+  saved = jax.device_put_replicated, acting.Evaluator
   jax.device_put_replicated = device_put_replicated_on_pmap_axis
+  acting.Evaluator = committed_evaluator(saved[1])
   try:
     yield
   finally:
-    jax.device_put_replicated = saved
+    jax.device_put_replicated, acting.Evaluator = saved

@@ -243,7 +243,7 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
   interval = p.num_timesteps / max(p.num_evals - 1, 1)
   num_evals = max(2, math.ceil(remaining / interval) + 1)
   recorder = Recorder(cfg, run_dir, done_before, quiet)
-  with compat.replicated_on_pmap_axis():  # the training epoch compiles once, not twice
+  with compat.compile_once():  # the training epoch and the evaluation compile once each
     ppo.train(
         eval_env=DetumbleEnv(eval_cfg), num_timesteps=remaining, num_evals=num_evals,
         restore_params=None if restore is None else checkpoints.tree_to_params(restore),

@@ -71,7 +71,7 @@ def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
   train.schedule(cfg, 0)
   stamps = []
   t0 = time.time()
-  with compat.replicated_on_pmap_axis():  # as train.train_with_brax runs it
+  with compat.compile_once():  # as train.train_with_brax runs it
     ppo.train(num_timesteps=p.num_timesteps, num_evals=iterations + 1, run_evals=False,
               log_training_metrics=False,
               progress_fn=lambda step, m: stamps.append((time.time() - t0, step, dict(m))),

@@ -31,11 +31,13 @@ def test_fallback_stacks_one_copy_per_device():
   np.testing.assert_array_equal(out["w"][1], np.ones((2, 2)))
 
 
-def test_replicated_on_pmap_axis_names_the_mesh_and_is_undone():
-  saved = jax.device_put_replicated
-  with compat.replicated_on_pmap_axis():
+def test_compile_once_replicates_on_the_pmap_axis_and_is_undone():
+  from brax.training import acting  # pylint: disable=import-outside-toplevel
+  saved = jax.device_put_replicated, acting.Evaluator
+  with compat.compile_once():
     out = jax.device_put_replicated({"w": np.arange(4.0)}, jax.local_devices())
-  assert jax.device_put_replicated is saved
+    assert issubclass(acting.Evaluator, saved[1])
+  assert (jax.device_put_replicated, acting.Evaluator) == saved
   assert out["w"].sharding.mesh.axis_names == (compat.PMAP_AXIS,)
   np.testing.assert_array_equal(out["w"], np.arange(4.0)[None].repeat(len(jax.local_devices()), 0))
 
@@ -43,3 +45,12 @@ def test_replicated_on_pmap_axis_names_the_mesh_and_is_undone():
 def test_pmap_axis_is_brax_ppo_s():
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
   assert compat.PMAP_AXIS == ppo._PMAP_AXIS_NAME  # pylint: disable=protected-access
+
+
+def test_committed_evaluator_commits_its_first_state():
+  class Stub:
+    def __init__(self):
+      self._eval_state_to_donate = {"x": jp.zeros(2)}
+
+  assert not Stub()._eval_state_to_donate["x"].committed
+  assert compat.committed_evaluator(Stub)()._eval_state_to_donate["x"].committed

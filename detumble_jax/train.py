@@ -15,9 +15,6 @@ import sys
 import time
 
 EXIT_BAD_INPUT = 2
-# MJX's GPU advice: let XLA emit Triton kernels for every matmul fusion (the small dense
-# products of the mass matrix, Jacobians and solver), not only the ones it would pick.
-TRITON_GEMM_FLAG = "--xla_gpu_triton_gemm_any"
 
 
 def parse_args(argv):
@@ -31,18 +28,6 @@ def parse_args(argv):
                  help="override a config value by dotted name, e.g. ppo.learning_rate=1e-3")
   p.add_argument("--quiet", action="store_true", help="no progress lines")
   return p.parse_args(argv)
-
-
-def enable_triton_gemm() -> str:
-  """Adds TRITON_GEMM_FLAG=True to XLA_FLAGS unless set there; returns XLA_FLAGS.
-
-  XLA reads the variable when JAX starts its backend, so call it before any computation.
-  XLA_FLAGS=--xla_gpu_triton_gemm_any=False turns it off. XLA:CPU ignores it.
-  """
-  flags = os.environ.get("XLA_FLAGS", "")
-  if TRITON_GEMM_FLAG not in flags:
-    os.environ["XLA_FLAGS"] = f"{flags} {TRITON_GEMM_FLAG}=True".strip()
-  return os.environ["XLA_FLAGS"]
 
 
 def enable_compile_cache() -> str:
@@ -260,7 +245,6 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
 def main(argv=None) -> int:
   """Entry point: one clear error line and exit code 2 on bad input."""
   args = parse_args(sys.argv[1:] if argv is None else argv)
-  enable_triton_gemm()
   from detumble_jax import checkpoints, experiment, model  # pylint: disable=import-outside-toplevel
   try:
     run_dir = run(args)

@@ -77,7 +77,7 @@ def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
               progress_fn=lambda step, m: stamps.append((time.time() - t0, step, dict(m))),
               **train.ppo_train_args(cfg))
   sps = [float(m["training/sps"]) for _, _, m in stamps if "training/sps" in m]
-  steady = sps[len(sps) // 2:]  # the first epochs still compile (and recompile once)
+  steady = sps[len(sps) // 2:]  # the later half: the first epoch includes the compile
   return {"num_envs": num_envs, "iterations": iterations, "env_steps_per_iteration": per_iter,
           "first_epoch_wall_s": stamps[0][0] if stamps else None,
           "env_steps_per_s": sum(steady) / len(steady) if steady else None,
@@ -95,10 +95,9 @@ def main(argv=None) -> int:
   p.add_argument("--out", default="bench")
   p.add_argument("--tag", default="", help="suffix of the JSON file name (a variant's name)")
   args = p.parse_args(argv)
-  from detumble_jax import experiment, train  # pylint: disable=import-outside-toplevel
-  xla_flags = train.enable_triton_gemm()
   import jax  # pylint: disable=import-outside-toplevel
   import detumble_jax  # pylint: disable=import-outside-toplevel
+  from detumble_jax import experiment, train  # pylint: disable=import-outside-toplevel
   train.enable_compile_cache()
   dev = jax.devices()[0]
   cfg = experiment.load("paper")
@@ -107,7 +106,7 @@ def main(argv=None) -> int:
   env = detumble_jax.DetumbleEnv(cfg.env)
   result = {"device": dev.device_kind, "platform": dev.platform, "device_count": jax.device_count(),
             "commit": commit(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-            "jax": jax.__version__, "xla_flags": xla_flags, "overrides": list(args.overrides), "physics": [], "ppo": []}
+            "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""), "overrides": list(args.overrides), "physics": [], "ppo": []}
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   tag = f"-{args.tag}" if args.tag else ""

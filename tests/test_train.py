@@ -122,17 +122,6 @@ def test_missing_run_directory_is_a_clear_error(tmp_path, capsys):
   assert "no config.json" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("before, after", [
-    ("", "--xla_gpu_triton_gemm_any=True"),
-    ("--xla_foo=1", "--xla_foo=1 --xla_gpu_triton_gemm_any=True"),
-    ("--xla_gpu_triton_gemm_any=False", "--xla_gpu_triton_gemm_any=False"),
-])
-def test_triton_gemm_flag_is_added_unless_the_user_set_it(before, after, monkeypatch):
-  monkeypatch.setenv("XLA_FLAGS", before)
-  assert train.enable_triton_gemm() == after
-  assert train.os.environ["XLA_FLAGS"] == after
-
-
 def test_config_saved_before_a_key_existed_replays_as_it_ran():
   """A saved env without the keys added later gets their old behaviour, not today's default."""
   saved = json.loads(experiment.to_json(experiment.load("paper")))

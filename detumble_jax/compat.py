@@ -1,7 +1,9 @@
 """The one place that bridges Brax 0.14.2 and newer jax.
 
 Brax 0.14.2's ppo.train calls `jax.device_put_replicated`, which jax removed in 0.10.0
-(it lives on as `jax._src.api.device_put_replicated` in 0.10/0.11, the GPU image's jax).
+(it lives on as `jax._src.api.device_put_replicated` in 0.10/0.11, the GPU image's jax);
+and, on jax >= 0.9, ppo.train would compile its training epoch and its evaluation twice
+each (compile_once).
 """
 
 import contextlib

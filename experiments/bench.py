@@ -106,7 +106,8 @@ def main(argv=None) -> int:
   env = detumble_jax.DetumbleEnv(cfg.env)
   result = {"device": dev.device_kind, "platform": dev.platform, "device_count": jax.device_count(),
             "commit": commit(), "date": datetime.datetime.now(datetime.timezone.utc).isoformat(),
-            "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""), "overrides": list(args.overrides), "physics": [], "ppo": []}
+            "jax": jax.__version__, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "overrides": list(args.overrides), "physics": [], "ppo": []}
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   tag = f"-{args.tag}" if args.tag else ""

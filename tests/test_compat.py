@@ -2,6 +2,9 @@
 
 import types
 
+from brax.envs.base import Env, State
+from brax.envs.wrappers import training as brax_wrappers
+from brax.training import acting
 import jax
 from jax import numpy as jp
 import numpy as np
@@ -32,7 +35,6 @@ def test_fallback_stacks_one_copy_per_device():
 
 
 def test_compile_once_replicates_on_the_pmap_axis_and_is_undone():
-  from brax.training import acting  # pylint: disable=import-outside-toplevel
   saved = jax.device_put_replicated, acting.Evaluator
   with compat.compile_once():
     out = jax.device_put_replicated({"w": np.arange(4.0)}, jax.local_devices())
@@ -47,10 +49,63 @@ def test_pmap_axis_is_brax_ppo_s():
   assert compat.PMAP_AXIS == ppo._PMAP_AXIS_NAME  # pylint: disable=protected-access
 
 
-def test_committed_evaluator_commits_its_first_state():
-  class Stub:
-    def __init__(self):
-      self._eval_state_to_donate = {"x": jp.zeros(2)}
+class Drift(Env):
+  """One float that the action moves: the smallest env Brax's Evaluator runs."""
 
-  assert not Stub()._eval_state_to_donate["x"].committed
-  assert compat.committed_evaluator(Stub)()._eval_state_to_donate["x"].committed
+  def reset(self, rng):
+    return State(pipeline_state=None, obs=jp.zeros(1), reward=jp.zeros(()), done=jp.zeros(()))
+
+  def step(self, state, action):
+    obs = state.obs + action
+    return state.replace(obs=obs, reward=-jp.sum(obs ** 2))
+
+  @property
+  def observation_size(self):
+    return 1
+
+  @property
+  def action_size(self):
+    return 1
+
+  @property
+  def backend(self):
+    return "none"
+
+
+def evaluation_compiles(evaluator_cls):
+  """How many programs three evaluations with committed params (as Brax's) compiled."""
+  env = brax_wrappers.EpisodeWrapper(brax_wrappers.VmapWrapper(Drift()), 5, 1)
+  make_policy = lambda gain: (lambda obs, key: (-gain * obs, {}))
+  ev = evaluator_cls(env, make_policy, num_eval_envs=2, episode_length=5, action_repeat=1,
+                     key=jax.random.PRNGKey(0))
+  gain = jax.device_put(jp.float32(0.5), jax.local_devices()[0])
+  for _ in range(3):
+    ev.run_evaluation(gain, {})
+  return ev._generate_eval_unroll._cache_size()  # pylint: disable=protected-access
+
+
+def test_committed_evaluator_compiles_its_evaluation_once():
+  assert evaluation_compiles(acting.Evaluator) == 2  # Brax's own: the first call, then the rest
+  assert evaluation_compiles(compat.committed_evaluator(acting.Evaluator)) == 1
+
+
+COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+
+def pmap_compiles(replicate):
+  """How many programs three chained calls of a pmap compile, from replicate's arrays."""
+  f = jax.pmap(lambda x: jax.tree.map(lambda v: v * 2.0, x), axis_name=compat.PMAP_AXIS)
+  x = replicate({"w": np.ones(3, np.float32)}, jax.local_devices())
+  counting, events = [True], []
+  jax.monitoring.register_event_duration_secs_listener(
+      lambda name, _secs, **_kw: events.append(name) if counting[0] and name == COMPILE_EVENT else None)
+  for _ in range(3):
+    x = f(x)
+  counting[0] = False
+  return len(events)
+
+
+def test_replicated_on_the_pmap_axis_compiles_brax_s_epoch_once():
+  compat.ensure_device_put_replicated()
+  assert pmap_compiles(jax.device_put_replicated) == 2  # jax's own: the first call, then the rest
+  assert pmap_compiles(compat.device_put_replicated_on_pmap_axis) == 1

@@ -8,6 +8,7 @@ import pathlib
 from ml_collections import config_dict
 
 from detumble_jax import config as config_lib
+from detumble_jax import policy
 
 EXPERIMENTS_DIR = pathlib.Path(__file__).resolve().parent.parent / "experiments"
 # the modules of experiments/ that are tools, not experiments
@@ -84,6 +85,12 @@ def validate(cfg: config_dict.ConfigDict) -> None:
     raise ConfigError(f"config value out of range: ppo.discounting = {p.discounting!r}")
   if p.learning_rate <= 0:
     raise ConfigError(f"config value out of range: ppo.learning_rate = {p.learning_rate!r}")
+  net = cfg.network
+  if net.distribution not in policy.DISTRIBUTIONS:
+    raise ConfigError(f"config value out of range: network.distribution = {net.distribution!r}"
+                      f" (one of {', '.join(policy.DISTRIBUTIONS)})")
+  if not net.init_noise_std > 0:
+    raise ConfigError(f"config value out of range: network.init_noise_std = {net.init_noise_std!r}")
   # configs saved before these keys existed ran with Brax's defaults
   lo = p.get("learning_rate_schedule_min_lr", 1e-5)
   hi = p.get("learning_rate_schedule_max_lr", 1e-2)
@@ -106,9 +113,17 @@ LEGACY_VALUES = {
 }
 
 
+# Network keys added later, with the values that the runs saved before them used.
+LEGACY_NETWORK = {"distribution": "tanh_normal", "init_noise_std": 0.5}
+
+
 def from_dict(d: dict) -> config_dict.ConfigDict:
   """A config rebuilt from its JSON form; env keys added since it was saved get defaults."""
   cfg = config_dict.ConfigDict(d)
+  if isinstance(d.get("network"), dict):
+    for key, old in LEGACY_NETWORK.items():
+      if key not in d["network"]:
+        cfg.network[key] = old
   if isinstance(d.get("env"), dict):
     env = config_lib.default_config()
     for dotted, old in LEGACY_VALUES.items():

@@ -7,6 +7,9 @@ A PPO action is Brax's deterministic one (make_inference_fn(..., deterministic=T
   logits = MLP(x)               Dense layers hidden_0 .. hidden_n, the config's activation
                                 after each but the last (networks.MLP)
   action = tanh(loc)            loc, scale = split(logits, 2): the mode of 'tanh_normal'
+With network.distribution 'normal' (networks.PolicyModuleWithStd) the hidden layers sit
+under MLP_0 (the activation after each), the mean layer is Dense_0, and the action is the
+mean itself, which the env clips to [-1, 1] as it clips a sample.
 """
 
 import numpy as np
@@ -16,6 +19,7 @@ from detumble_jax.observe import OBS_SIZE
 
 ACTION_SIZE = N_JOINTS + N_WRENCH
 KINDS = ("ppo", "baseline", "zero")
+DISTRIBUTIONS = ("tanh_normal", "normal")  # Brax's distribution_type values
 
 
 class PolicyError(ValueError):
@@ -79,7 +83,7 @@ def tanh_mode(logits):
 class MlpPolicy:
   """A deterministic Brax PPO policy held as float32 NumPy arrays (picklable)."""
 
-  def __init__(self, layers, mean, std, activation, step=None):
+  def __init__(self, layers, mean, std, activation, step=None, distribution="tanh_normal"):
     if activation not in ACTIVATIONS:
       raise PolicyError(f"activation {activation!r} has no NumPy version; "
                         f"known: {', '.join(sorted(ACTIVATIONS))}")
@@ -88,10 +92,12 @@ class MlpPolicy:
     self.std = np.asarray(std, np.float32)
     self.activation = activation
     self.step = step
+    self.distribution = distribution
 
   def __call__(self, obs):
     x = normalize(np.asarray(obs, np.float32), self.mean, self.std)
-    return tanh_mode(mlp(x, self.layers, ACTIVATIONS[self.activation]))
+    out = mlp(x, self.layers, ACTIVATIONS[self.activation])
+    return tanh_mode(out) if self.distribution == "tanh_normal" else out
 
 
 class ZeroPolicy:
@@ -112,28 +118,45 @@ def _setting(cfg, dotted):
   return node
 
 
-def _layers(policy_tree, hidden):
-  """[(kernel, bias)] of hidden_0 .. hidden_n, checked against the config's layer sizes."""
+def _dense_layers(policy_tree, hidden, distribution):
+  """(name, params) of the policy's Dense layers in order, the output width, and whether a
+  layer beyond the config's sizes is present, in the distribution's parameter layout."""
   params = policy_tree.get("params", {}) if isinstance(policy_tree, dict) else {}
-  sizes = [OBS_SIZE] + list(hidden) + [2 * ACTION_SIZE]
+  n = len(hidden)
+  if distribution == "tanh_normal":  # one MLP; its last layer gives loc and scale
+    named = [(f"hidden_{i}", params.get(f"hidden_{i}")) for i in range(n + 1)]
+    return named, 2 * ACTION_SIZE, f"hidden_{n + 1}" in params
+  trunk = params.get("MLP_0", {})  # the hidden layers, then the mean layer
+  named = [(f"MLP_0/hidden_{i}", trunk.get(f"hidden_{i}")) for i in range(n)]
+  return named + [("Dense_0", params.get("Dense_0"))], ACTION_SIZE, f"hidden_{n}" in trunk
+
+
+def _layers(policy_tree, hidden, distribution="tanh_normal"):
+  """[(kernel, bias)] of the policy's layers, checked against the config's layer sizes."""
+  named, out_size, extra = _dense_layers(policy_tree, hidden, distribution)
+  sizes = [OBS_SIZE] + list(hidden) + [out_size]
   layers = []
-  for i in range(len(sizes) - 1):
-    layer = params.get(f"hidden_{i}")
-    if layer is None or "kernel" not in layer or "bias" not in layer:
-      raise PolicyError(f"policy parameters lack layer hidden_{i}")
+  for i, (name, layer) in enumerate(named):
+    if not isinstance(layer, dict) or "kernel" not in layer or "bias" not in layer:
+      raise PolicyError(f"policy parameters lack layer {name} (network.distribution = "
+                        f"{distribution!r})")
     kernel, bias = np.asarray(layer["kernel"]), np.asarray(layer["bias"])
     if kernel.shape != (sizes[i], sizes[i + 1]) or bias.shape != (sizes[i + 1],):
-      raise PolicyError(f"policy layer hidden_{i} has shape {kernel.shape}, the config "
+      raise PolicyError(f"policy layer {name} has shape {kernel.shape}, the config "
                         f"says {(sizes[i], sizes[i + 1])}")
     layers.append((kernel, bias))
-  if f"hidden_{len(layers)}" in params:
+  if extra:
     raise PolicyError(f"policy has more layers than network.policy_hidden = {list(hidden)}")
   return layers
 
 
 def from_tree(tree, cfg, step=None):
   """An MlpPolicy from a checkpoint tree (checkpoints.params_to_tree) and the run config."""
-  layers = _layers(tree.get("policy"), _setting(cfg, "network.policy_hidden"))
+  distribution = _setting(cfg, "network.distribution")
+  if distribution not in DISTRIBUTIONS:
+    raise PolicyError(f"network.distribution {distribution!r} has no NumPy policy; "
+                      f"known: {', '.join(DISTRIBUTIONS)}")
+  layers = _layers(tree.get("policy"), _setting(cfg, "network.policy_hidden"), distribution)
   if _setting(cfg, "ppo.normalize_observations"):
     norm = tree.get("normalizer") or {}
     if "mean" not in norm or "std" not in norm:
@@ -143,7 +166,7 @@ def from_tree(tree, cfg, step=None):
       raise PolicyError(f"normaliser has shape {mean.shape}, expected ({OBS_SIZE},)")
   else:
     mean, std = np.zeros(OBS_SIZE), np.ones(OBS_SIZE)
-  return MlpPolicy(layers, mean, std, _setting(cfg, "network.activation"), step)
+  return MlpPolicy(layers, mean, std, _setting(cfg, "network.activation"), step, distribution)
 
 
 def load_policy(checkpoint_dir):

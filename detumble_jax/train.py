@@ -53,7 +53,10 @@ def network_factory(net):
       ppo_networks.make_ppo_networks,
       policy_hidden_layer_sizes=tuple(net.policy_hidden),
       value_hidden_layer_sizes=tuple(net.value_hidden),
-      activation=getattr(jax.nn, net.activation))
+      activation=getattr(jax.nn, net.activation),
+      distribution_type=net.distribution,
+      # 'normal': a state-independent std held as its log (positive at any step size)
+      noise_std_type="log", init_noise_std=net.init_noise_std)
 
 
 def ppo_train_args(cfg) -> dict:

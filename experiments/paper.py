@@ -47,7 +47,13 @@ def config() -> config_dict.ConfigDict:
   c.env.solver.max_geom_pairs = BROADPHASE_PAIRS
   c.env.reward.w_v_sys = c.env.reward.w_w_sys = SYSTEM_WEIGHT
   c.network = config_dict.ConfigDict(dict(
-      policy_hidden=(256, 256, 256), value_hidden=(256, 256, 256), activation="tanh"))
+      policy_hidden=(256, 256, 256), value_hidden=(256, 256, 256), activation="tanh",
+      # Brax's action distribution (train.DISTRIBUTIONS). "tanh_normal": tanh of a Gaussian
+      # whose std the MLP outputs (softplus + 0.001). "normal": rsl_rl's, the paper's: a
+      # Gaussian with one learned std per action, independent of the state, starting at
+      # init_noise_std; the env clips the sample to [-1, 1].
+      distribution="tanh_normal",
+      init_noise_std=0.5))  # "normal" only
   c.ppo = config_dict.ConfigDict(dict(
       num_timesteps=ITERATIONS * NUM_ENVS * UNROLL,
       num_envs=NUM_ENVS,

@@ -50,6 +50,48 @@ def test_numpy_policy_equals_brax_inference(smoke_run):
   assert pol.step == checkpoints.latest(smoke_run)[0]
 
 
+@pytest.mark.parametrize("distribution", policy.DISTRIBUTIONS)
+def test_numpy_policy_equals_brax_for_each_distribution(distribution):
+  """Freshly initialised Brax networks of each distribution, with a non-trivial normaliser."""
+  from brax.training.acme import running_statistics, specs  # pylint: disable=import-outside-toplevel
+  from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
+  from detumble_jax import train  # pylint: disable=import-outside-toplevel
+  cfg = experiment.load("smoke")
+  cfg.network.distribution = distribution
+  nets = train.network_factory(cfg.network)(
+      66, 20, preprocess_observations_fn=running_statistics.normalize)
+  rng = np.random.default_rng(1)
+  norm = running_statistics.init_state(specs.Array((66,), jp.float32))
+  norm = running_statistics.update(norm, jp.asarray(rng.normal(2.0, 3.0, (512, 66)), jp.float32))
+  pol_params = nets.policy_network.init(jax.random.PRNGKey(3))
+  # a mean far from zero, so the 'normal' mode leaves [-1, 1] and tanh_normal's saturates
+  pol_params = jax.tree_util.tree_map(lambda x: x * 3.0, pol_params)
+  params = (norm, pol_params, nets.value_network.init(jax.random.PRNGKey(4)))
+  infer = ppo_networks.make_inference_fn(nets)(params[:2], deterministic=True)
+  obs = jp.asarray(rng.normal(2.0, 6.0, (64, 66)), jp.float32)
+  expected = np.asarray(infer(obs, jax.random.PRNGKey(0))[0])
+  got = policy.from_tree(checkpoints.params_to_tree(params), cfg)(np.asarray(obs))
+  np.testing.assert_allclose(got, expected, atol=1e-5)
+  assert (np.abs(expected) > 1.0).any() == (distribution == "normal")
+
+
+def test_policy_rejects_a_layout_of_another_distribution():
+  """A tanh_normal parameter tree read as 'normal' (and back) is one clear PolicyError."""
+  from brax.training.acme import running_statistics, specs  # pylint: disable=import-outside-toplevel
+  from detumble_jax import train  # pylint: disable=import-outside-toplevel
+  cfg = experiment.load("smoke")
+  nets = train.network_factory(cfg.network)(66, 20)
+  norm = running_statistics.init_state(specs.Array((66,), jp.float32))
+  tree = checkpoints.params_to_tree(
+      (norm, nets.policy_network.init(jax.random.PRNGKey(0)), {}))
+  cfg.network.distribution = "normal"
+  with pytest.raises(policy.PolicyError, match="MLP_0/hidden_0"):
+    policy.from_tree(tree, cfg)
+  cfg.network.distribution = "beta"
+  with pytest.raises(policy.PolicyError, match="distribution"):
+    policy.from_tree(tree, cfg)
+
+
 @pytest.mark.parametrize("name", sorted(policy.ACTIVATIONS))
 def test_activations_match_jax_nn(name):
   x = np.linspace(-8.0, 8.0, 1601, dtype=np.float32)

@@ -89,6 +89,9 @@ def validate(cfg: config_dict.ConfigDict) -> None:
   if net.distribution not in policy.DISTRIBUTIONS:
     raise ConfigError(f"config value out of range: network.distribution = {net.distribution!r}"
                       f" (one of {', '.join(policy.DISTRIBUTIONS)})")
+  if not net.policy_head_init_scale >= 0:
+    raise ConfigError("config value out of range: network.policy_head_init_scale = "
+                      f"{net.policy_head_init_scale!r}")
   if not net.init_noise_std > 0:
     raise ConfigError(f"config value out of range: network.init_noise_std = {net.init_noise_std!r}")
   # configs saved before these keys existed ran with Brax's defaults
@@ -114,7 +117,8 @@ LEGACY_VALUES = {
 
 
 # Network keys added later, with the values that the runs saved before them used.
-LEGACY_NETWORK = {"distribution": "tanh_normal", "init_noise_std": 0.5}
+LEGACY_NETWORK = {"distribution": "tanh_normal", "init_noise_std": 0.5,
+                  "policy_head_init_scale": 1.0}
 
 
 def from_dict(d: dict) -> config_dict.ConfigDict:

@@ -118,17 +118,23 @@ def _setting(cfg, dotted):
   return node
 
 
+def output_layer(distribution, n_hidden):
+  """The key path, under the policy's params, of the layer that outputs the action mean."""
+  return (f"hidden_{n_hidden}",) if distribution == "tanh_normal" else ("Dense_0",)
+
+
 def _dense_layers(policy_tree, hidden, distribution):
   """(name, params) of the policy's Dense layers in order, the output width, and whether a
   layer beyond the config's sizes is present, in the distribution's parameter layout."""
   params = policy_tree.get("params", {}) if isinstance(policy_tree, dict) else {}
   n = len(hidden)
+  head = output_layer(distribution, n)[0]
   if distribution == "tanh_normal":  # one MLP; its last layer gives loc and scale
-    named = [(f"hidden_{i}", params.get(f"hidden_{i}")) for i in range(n + 1)]
-    return named, 2 * ACTION_SIZE, f"hidden_{n + 1}" in params
+    named = [(f"hidden_{i}", params.get(f"hidden_{i}")) for i in range(n)]
+    return named + [(head, params.get(head))], 2 * ACTION_SIZE, f"hidden_{n + 1}" in params
   trunk = params.get("MLP_0", {})  # the hidden layers, then the mean layer
   named = [(f"MLP_0/hidden_{i}", trunk.get(f"hidden_{i}")) for i in range(n)]
-  return named + [("Dense_0", params.get("Dense_0"))], ACTION_SIZE, f"hidden_{n}" in trunk
+  return named + [(head, params.get(head))], ACTION_SIZE, f"hidden_{n}" in trunk
 
 
 def _layers(policy_tree, hidden, distribution="tanh_normal"):

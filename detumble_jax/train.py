@@ -5,14 +5,16 @@
 """
 
 import argparse
+import dataclasses
 import datetime
-import functools
 import json
 import math
 import os
 import pathlib
 import sys
 import time
+
+from detumble_jax import policy
 
 EXIT_BAD_INPUT = 2
 
@@ -49,14 +51,35 @@ def network_factory(net):
   """The paper's policy and value MLPs for Brax PPO."""
   import jax  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
-  return functools.partial(
-      ppo_networks.make_ppo_networks,
-      policy_hidden_layer_sizes=tuple(net.policy_hidden),
-      value_hidden_layer_sizes=tuple(net.value_hidden),
-      activation=getattr(jax.nn, net.activation),
-      distribution_type=net.distribution,
-      # 'normal': a state-independent std held as its log (positive at any step size)
-      noise_std_type="log", init_noise_std=net.init_noise_std)
+
+  def make(*args, **kwargs):
+    nets = ppo_networks.make_ppo_networks(
+        *args, **kwargs,
+        policy_hidden_layer_sizes=tuple(net.policy_hidden),
+        value_hidden_layer_sizes=tuple(net.value_hidden),
+        activation=getattr(jax.nn, net.activation),
+        distribution_type=net.distribution,
+        # 'normal': a state-independent std held as its log (positive at any step size)
+        noise_std_type="log", init_noise_std=net.init_noise_std)
+    if net.policy_head_init_scale == 1.0:
+      return nets
+    head = policy.output_layer(net.distribution, len(net.policy_hidden))
+    init = lambda key: scale_layer(nets.policy_network.init(key), head,
+                                   net.policy_head_init_scale)
+    return nets.replace(policy_network=dataclasses.replace(nets.policy_network, init=init))
+  return make
+
+
+def scale_layer(params, path, scale):
+  """Flax params with the kernel and bias of the layer at params['params'][path] scaled."""
+  import jax  # pylint: disable=import-outside-toplevel
+  inner = dict(params["params"])
+  node = inner
+  for key in path[:-1]:
+    node[key] = dict(node[key])
+    node = node[key]
+  node[path[-1]] = jax.tree_util.tree_map(lambda x: x * scale, node[path[-1]])
+  return {**params, "params": inner}
 
 
 def ppo_train_args(cfg) -> dict:

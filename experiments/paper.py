@@ -53,7 +53,10 @@ def config() -> config_dict.ConfigDict:
       # Gaussian with one learned std per action, independent of the state, starting at
       # init_noise_std; the env clips the sample to [-1, 1].
       distribution="tanh_normal",
-      init_noise_std=0.5))  # "normal" only
+      init_noise_std=0.5,  # "normal" only
+      # the policy's output layer at init, times this: 1 is Brax's lecun_uniform; small
+      # values start PPO at about the zero action (Andrychowicz et al. 2021 advise 0.01)
+      policy_head_init_scale=1.0))
   c.ppo = config_dict.ConfigDict(dict(
       num_timesteps=ITERATIONS * NUM_ENVS * UNROLL,
       num_envs=NUM_ENVS,

@@ -10,7 +10,7 @@ from jax import numpy as jp
 import numpy as np
 import pytest
 
-from detumble_jax import checkpoints, config as config_lib, experiment, metrics, train
+from detumble_jax import checkpoints, config as config_lib, experiment, metrics, policy, train
 
 
 def rows(run_dir):
@@ -175,3 +175,31 @@ def test_paper_rsl_is_paper_with_rsl_rl_update_structure():
   assert rsl["ppo.num_timesteps"] == 102_236_160
   assert rsl["ppo.num_minibatches"] * rsl["ppo.num_updates_per_batch"] == 20
   assert rsl["ppo.batch_size"] * rsl["ppo.num_minibatches"] == paper["ppo.num_envs"]
+
+
+@pytest.mark.parametrize("distribution", ["tanh_normal", "normal"])
+def test_policy_head_init_scale_scales_only_the_output_layer(distribution):
+  """Scale 1 is Brax's init; 0.01 shrinks the output layer alone, so the first deterministic
+  actions are 1 % of Brax's (about the zero action)."""
+  from brax.training.acme import running_statistics, specs  # pylint: disable=import-outside-toplevel
+  cfg = experiment.load("smoke")
+  cfg.network.distribution = distribution
+  brax_init = train.network_factory(cfg.network)(66, 20)
+  cfg.network.policy_head_init_scale = 0.01
+  small = train.network_factory(cfg.network)(66, 20)
+  key = jax.random.PRNGKey(0)
+  p1, p2 = brax_init.policy_network.init(key), small.policy_network.init(key)
+  head = "/".join(policy.output_layer(distribution, len(cfg.network.policy_hidden)))
+  for (path, a), (_, b) in zip(jax.tree_util.tree_leaves_with_path(p1),
+                               jax.tree_util.tree_leaves_with_path(p2)):
+    name = "/".join(k.key for k in path)
+    np.testing.assert_allclose(b, a * (0.01 if name.startswith(f"params/{head}/") else 1.0),
+                               rtol=1e-6)
+  obs = jax.random.normal(jax.random.PRNGKey(1), (64, 66))
+  norm = running_statistics.init_state(specs.Array((66,), jp.float32))
+  act = lambda nets, p: np.asarray(ppo_networks.make_inference_fn(nets)(
+      (norm, p), deterministic=True)(obs, key)[0], np.float64)
+  a1, a2 = act(brax_init, p1), act(small, p2)
+  expected = np.tanh(0.01 * np.arctanh(a1)) if distribution == "tanh_normal" else 0.01 * a1
+  np.testing.assert_allclose(a2, expected, rtol=1e-3, atol=1e-6)
+  assert np.abs(a1).max() > 0.3 and np.abs(a2).max() < 0.03

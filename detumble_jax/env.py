@@ -125,7 +125,7 @@ class DetumbleEnv(Env):
     kin = self._kinematics(data, info["target_com"])
     a = jp.clip(action, -1.0, 1.0)
     n_collisions = self.count_collisions(data)
-    terms = rewards.reward_terms(kin, data.actuator_force[idx.servo_actuators], a,
+    terms = rewards.reward_terms(kin, data.actuator_force[idx.servo_actuators], action,
                                  info["prev_action"], unit_wrench, n_collisions, cfg.reward,
                                  jp.asarray(self._system_rate_map, jp.float32))
     bad = observe.implausible(data.qpos, data.qvel, kin, idx, cfg.termination)
@@ -136,7 +136,7 @@ class DetumbleEnv(Env):
 
     t = info["t"] + 1
     progress = info["progress"] + 1
-    info = {**info, "rng": rng, "progress": progress, "t": t, "prev_action": a,
+    info = {**info, "rng": rng, "progress": progress, "t": t, "prev_action": action,
             "unit_wrench": unit_wrench, "base_twist": jp.concatenate([kin.v_base, kin.w_base])}
     # merged, so keys a wrapper added at reset (Brax's eval 'reward') keep the structure
     metrics = {**state.metrics, **self._metrics(terms, kin, n_collisions, bad, t, progress, data)}

@@ -210,7 +210,7 @@ def _loop(rp, draw, policy, noise, steps, rec):
     a = np.clip(action, -1.0, 1.0)
     n_col = model_lib.colliding_pairs_cpu(m, d)
     tau = np.array(d.actuator_force[servo])
-    terms = rewards.reward_terms(kin, tau, a, prev_action, unit_wrench, n_col, cfg.reward,
+    terms = rewards.reward_terms(kin, tau, action, prev_action, unit_wrench, n_col, cfg.reward,
                                  rp.system_rate_map)
     bad = sim_bad or bool(observe.implausible(d.qpos, d.qvel, kin, idx, cfg.termination))
     obs = observe.sanitize(observe.observation(kin, base_twist, noise[k + 1], a, cfg))
@@ -221,7 +221,7 @@ def _loop(rp, draw, policy, noise, steps, rec):
     if bad:
       rec["unstable"][k] = True
       return k + 1
-    prev_action, base_twist = a, np.concatenate([kin.v_base, kin.w_base])
+    prev_action, base_twist = action, np.concatenate([kin.v_base, kin.w_base])
   return steps
 
 

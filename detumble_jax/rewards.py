@@ -68,12 +68,12 @@ def joint_torque_penalty(tau, w_torque):
 
 
 def jitter_penalty(action, prev_action, w_jitter):
-  """w_jitter * ||a_t - a_{t-1}||^2 over the whole clipped 20-vector."""
+  """w_jitter * ||a_t - a_{t-1}||^2 over the whole 20-vector."""
   return w_jitter * _sq(action - prev_action)
 
 
 def arm_energy(dq_unit, w_arms):
-  """w_arms * sum dq^2, joint deltas in unit range."""
+  """w_arms * sum dq^2, joint deltas in unit range (the command, before clipping)."""
   return w_arms * _sq(dq_unit)
 
 
@@ -93,7 +93,13 @@ def collision_penalty(n_collisions, w_collision):
 
 
 def reward_terms(kin, tau, action, prev_action, unit_wrench, n_collisions, rw, rate_map):
-  """All terms by name (see TERMS); action is the clipped 20-vector, rw the reward config."""
+  """All terms by name (see TERMS); rw is the reward config.
+
+  action and prev_action are the policy's 20-vectors as it sent them, before the env clips
+  them to [-1, 1] (Isaac Lab's action_rate_l2 takes the raw action too): a Gaussian policy
+  cannot lower the jitter of its own exploration noise by pushing its mean into the clip.
+  tanh_normal actions lie in [-1, 1], where raw and clipped agree.
+  """
   v_c, w_c = system_rates(kin, rate_map)
   return {
       "wide": detumble_wide(kin.v_base, kin.w_base, kin.v_deb, kin.w_deb,

@@ -164,6 +164,20 @@ def test_joint_targets_are_q_plus_scaled_delta(env, step):
   np.testing.assert_allclose(np.asarray(s2.pipeline_state.ctrl[:14]), expected, atol=1e-6)
 
 
+def test_action_penalties_take_the_raw_action_the_physics_the_clipped(env, step):
+  """Jitter and arm energy on the action as sent (Isaac Lab's convention); the servo targets
+  and the observed previous action use it clipped to [-1, 1]."""
+  s = start(env, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+  a = np.linspace(-1.5, 1.5, 20).astype(np.float32)
+  rw = env.config.reward
+  s2 = step(s, a)  # previous action: zero
+  np.testing.assert_allclose(s2.metrics["reward/arms"], rw.w_arms * np.sum(a[:14] ** 2), rtol=1e-5)
+  np.testing.assert_allclose(s2.metrics["reward/jitter"], rw.w_jitter * np.sum(a ** 2), rtol=1e-5)
+  np.testing.assert_allclose(s2.obs[46:66], np.clip(a, -1.0, 1.0), atol=1e-6)
+  s3 = step(s2, jp.zeros(20))  # back to zero: the jitter of the raw step again
+  np.testing.assert_allclose(s3.metrics["reward/jitter"], rw.w_jitter * np.sum(a ** 2), rtol=1e-5)
+
+
 def test_non_finite_state_terminates_with_finite_observation(env, step):
   s = start(env, [0.01, 0.0, 0.0], [0.0, 0.0, 0.0])
   bad = s.pipeline_state.replace(qvel=s.pipeline_state.qvel.at[3].set(jp.nan))

@@ -93,7 +93,9 @@ def assert_parity(rp, mjx, draw, actions):
 
 
 def random_actions(seed, steps=PARITY_STEPS):
-  return np.random.default_rng(seed).uniform(-1.0, 1.0, (steps, 20))
+  """Uniform in [-1.5, 1.5]: a third beyond the unit range, clipped for the physics, raw in
+  the action penalties, as a Gaussian policy's samples are."""
+  return np.random.default_rng(seed).uniform(-1.5, 1.5, (steps, 20))
 
 
 def test_replay_matches_mjx_env(rp_paper, mjx):

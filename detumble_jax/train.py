@@ -71,15 +71,11 @@ def network_factory(net):
 
 
 def scale_layer(params, path, scale):
-  """Flax params with the kernel and bias of the layer at params['params'][path] scaled."""
+  """Flax params with every leaf under params['params'][path] (kernel, bias) times scale."""
   import jax  # pylint: disable=import-outside-toplevel
-  inner = dict(params["params"])
-  node = inner
-  for key in path[:-1]:
-    node[key] = dict(node[key])
-    node = node[key]
-  node[path[-1]] = jax.tree_util.tree_map(lambda x: x * scale, node[path[-1]])
-  return {**params, "params": inner}
+  prefix = ("params", *path)
+  under = lambda keys: tuple(k.key for k in keys[:len(prefix)]) == prefix
+  return jax.tree_util.tree_map_with_path(lambda keys, x: x * scale if under(keys) else x, params)
 
 
 def ppo_train_args(cfg) -> dict:

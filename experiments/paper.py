@@ -48,7 +48,7 @@ def config() -> config_dict.ConfigDict:
   c.env.reward.w_v_sys = c.env.reward.w_w_sys = SYSTEM_WEIGHT
   c.network = config_dict.ConfigDict(dict(
       policy_hidden=(256, 256, 256), value_hidden=(256, 256, 256), activation="tanh",
-      # Brax's action distribution (train.DISTRIBUTIONS). "tanh_normal": tanh of a Gaussian
+      # Brax's action distribution (policy.DISTRIBUTIONS). "tanh_normal": tanh of a Gaussian
       # whose std the MLP outputs (softplus + 0.001). "normal": rsl_rl's, the paper's: a
       # Gaussian with one learned std per action, independent of the state, starting at
       # init_noise_std; the env clips the sample to [-1, 1].

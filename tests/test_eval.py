@@ -76,7 +76,8 @@ def test_numpy_policy_equals_brax_for_each_distribution(distribution):
 
 
 def test_policy_rejects_a_layout_of_another_distribution():
-  """A tanh_normal parameter tree read as 'normal' (and back) is one clear PolicyError."""
+  """A tanh_normal parameter tree read as 'normal', or as an unknown distribution, is one
+  clear PolicyError."""
   from brax.training.acme import running_statistics, specs  # pylint: disable=import-outside-toplevel
   from detumble_jax import train  # pylint: disable=import-outside-toplevel
   cfg = experiment.load("smoke")

@@ -177,7 +177,7 @@ def test_paper_rsl_is_paper_with_rsl_rl_update_structure():
   assert rsl["ppo.batch_size"] * rsl["ppo.num_minibatches"] == paper["ppo.num_envs"]
 
 
-@pytest.mark.parametrize("distribution", ["tanh_normal", "normal"])
+@pytest.mark.parametrize("distribution", policy.DISTRIBUTIONS)
 def test_policy_head_init_scale_scales_only_the_output_layer(distribution):
   """Scale 1 is Brax's init; 0.01 shrinks the output layer alone, so the first deterministic
   actions are 1 % of Brax's (about the zero action)."""

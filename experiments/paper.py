@@ -52,7 +52,7 @@ def config() -> config_dict.ConfigDict:
       # whose std the MLP outputs (softplus + 0.001). "normal": rsl_rl's, the paper's: a
       # Gaussian with one learned std per action, independent of the state, starting at
       # init_noise_std; the env clips the sample to [-1, 1].
-      distribution="tanh_normal",
+      distribution="normal",
       init_noise_std=0.5,  # "normal" only
       # the policy's output layer at init, times this: 1 is Brax's lecun_uniform; small
       # values start PPO at about the zero action (Andrychowicz et al. 2021 advise 0.01)

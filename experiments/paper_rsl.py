@@ -4,7 +4,7 @@ rsl_rl, which the paper ran, takes 4 minibatches x 5 epochs = 20 Adam steps per 
 `paper` keeps the paper's minibatch size (1024 envs x 24 steps) and so takes 16 x 5 = 80.
 Here: 4 minibatches of 4096 envs x 24 steps, 20 steps per iteration, each on a four times
 larger minibatch; otherwise `paper` as it was when this ran: 260 iterations (102 M env
-steps) and no system reward term.
+steps), no system reward term and Brax's tanh_normal distribution.
 Trained once (one H100, 2026-12-15, commit 7ab50bf, results/training/2026-12-15-rsl-k8):
 102 M env steps, 454k env steps/s in steady epochs, last evaluation 366 s after the start.
 The adaptive rate stayed at 1.7e-5 to 1.2e-4 (not at the 1e-5 floor) and the run was still
@@ -29,6 +29,7 @@ def config() -> config_dict.ConfigDict:
   c = paper.config()
   c.name = "paper_rsl"
   c.env.reward.w_v_sys = c.env.reward.w_w_sys = 0.0
+  c.network.distribution = "tanh_normal"
   c.ppo.num_timesteps = ITERATIONS * c.ppo.num_envs * c.ppo.unroll_length
   c.ppo.num_minibatches = MINIBATCHES
   c.ppo.batch_size = c.ppo.num_envs // MINIBATCHES

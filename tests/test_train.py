@@ -165,13 +165,14 @@ def _flat(d, prefix=""):
 
 def test_paper_rsl_is_paper_with_rsl_rl_update_structure():
   """It differs from paper where its docstring says: 20 Adam steps per iteration, and paper's
-  settings of its day (260 iterations, no system term)."""
+  settings of its day (260 iterations, no system term, tanh_normal)."""
   paper = _flat(json.loads(experiment.to_json(experiment.load("paper"))))
   rsl = _flat(json.loads(experiment.to_json(experiment.load("paper_rsl"))))
   changed = {k for k in paper if paper[k] != rsl[k]}
   assert changed == {"name", "ppo.num_minibatches", "ppo.batch_size", "ppo.num_timesteps",
-                     "env.reward.w_v_sys", "env.reward.w_w_sys"}
+                     "env.reward.w_v_sys", "env.reward.w_w_sys", "network.distribution"}
   assert rsl["env.reward.w_v_sys"] == rsl["env.reward.w_w_sys"] == 0.0  # as it was trained
+  assert rsl["network.distribution"] == "tanh_normal"
   assert rsl["ppo.num_timesteps"] == 102_236_160
   assert rsl["ppo.num_minibatches"] * rsl["ppo.num_updates_per_batch"] == 20
   assert rsl["ppo.batch_size"] * rsl["ppo.num_minibatches"] == paper["ppo.num_envs"]

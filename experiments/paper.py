@@ -14,14 +14,17 @@ What we run (faster on one H100, same minibatch size of 1024 x 24 samples):
 
 Tuned where the paper is silent (first H100 run, 2026-12-14: lr 3e-4 fixed gave
 KL 0.044 per update and a drifting deterministic policy): rsl_rl's adaptive-KL
-learning rate (1e-3 start, desired KL 0.01), entropy 1e-3. The exploration noise is Brax's
-tanh_normal one: a state-dependent std, softplus of the policy MLP's second half + 0.001,
-0.7 on average at initialisation.
-Beyond the paper, two settings of the shipped run (2026-12-15, one H100, commit ba78227):
+learning rate (1e-3 start, desired KL 0.01), entropy 1e-3.
+The action distribution is rsl_rl's, the paper's ("normal": one learned std per action,
+0.5 at init, the sample clipped by the env). Brax's default, tanh_normal, trained every run
+before the shipped one and left the arms holding a command that its jitter penalty paid for
+(README, "Why the arms hold a command"); the same run with tanh_normal scored paper ratio
+0.71 (results/training/2026-12-15-shipped-tanh), with normal 0.27 (checkpoints/paper).
+Beyond the paper, two settings, first in the run shipped from commit ba78227 (2026-12-15):
   - the reward's system term at -0.5, r_fine's weight (rewards.system_penalty): the
     coupled system's P / M and I_c^-1 L_c. The same run without it (k = 8, 180 iterations,
     results/training/2026-12-15-k8-180it) ended at paper ratio 2.49, w_base 6.4e-3; with
-    it, 0.71 (1000-episode replays), the system's end momentum |p| 0.15, |L| 0.07 kg m^2/s;
+    it, 0.71 (1000-episode replays, both tanh_normal), the end momentum |p| 0.15, |L| 0.07;
   - the MJX broad phase at k = 8 pairs per group (config.BROADPHASE_PAIRS), 1.15x the
     throughput of all 51 pairs; no contact pair dropped in any evaluation of four runs.
 Every H100 run and what it changed: README, Training runs; their records: results/training/.

@@ -75,18 +75,21 @@ def test_numpy_policy_equals_brax_for_each_distribution(distribution):
   assert (np.abs(expected) > 1.0).any() == (distribution == "normal")
 
 
-def test_policy_rejects_a_layout_of_another_distribution():
-  """A tanh_normal parameter tree read as 'normal', or as an unknown distribution, is one
-  clear PolicyError."""
+@pytest.mark.parametrize("built", policy.DISTRIBUTIONS)
+def test_policy_rejects_a_layout_of_another_distribution(built):
+  """A parameter tree read as the other distribution, or as an unknown one, is one clear
+  PolicyError."""
   from brax.training.acme import running_statistics, specs  # pylint: disable=import-outside-toplevel
   from detumble_jax import train  # pylint: disable=import-outside-toplevel
   cfg = experiment.load("smoke")
+  cfg.network.distribution = built
   nets = train.network_factory(cfg.network)(66, 20)
   norm = running_statistics.init_state(specs.Array((66,), jp.float32))
   tree = checkpoints.params_to_tree(
       (norm, nets.policy_network.init(jax.random.PRNGKey(0)), {}))
-  cfg.network.distribution = "normal"
-  with pytest.raises(policy.PolicyError, match="MLP_0/hidden_0"):
+  policy.from_tree(tree, cfg)  # its own layout reads
+  cfg.network.distribution, = set(policy.DISTRIBUTIONS) - {built}
+  with pytest.raises(policy.PolicyError, match="lack layer"):
     policy.from_tree(tree, cfg)
   cfg.network.distribution = "beta"
   with pytest.raises(policy.PolicyError, match="distribution"):

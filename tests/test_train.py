@@ -61,8 +61,10 @@ def test_checkpoint_loads_into_a_policy_that_acts(smoke_run):
   policy = inference_fn(smoke_run)
   obs = jax.random.normal(jax.random.PRNGKey(0), (5, 66))
   action, _ = policy(obs, jax.random.PRNGKey(1))
-  assert action.shape == (5, 20)
-  assert np.all(np.isfinite(action)) and np.all(np.abs(action) <= 1.0)
+  assert action.shape == (5, 20) and np.all(np.isfinite(action))
+  assert not np.allclose(action[0], action[1])  # it reads its observation
+  if checkpoints.read_config(smoke_run)["network"]["distribution"] == "tanh_normal":
+    assert np.all(np.abs(action) <= 1.0)  # a "normal" policy's mean is clipped by the env
 
 
 def test_resume_after_first_checkpoint_matches_straight_run(smoke_run, tmp_path):

@@ -61,17 +61,27 @@ def network_factory(net):
         distribution_type=net.distribution,
         # 'normal': a state-independent std held as its log (positive at any step size)
         noise_std_type="log", init_noise_std=net.init_noise_std)
-    if net.policy_head_init_scale == 1.0:
-      return nets
     head = policy.output_layer(net.distribution, len(net.policy_hidden))
-    init = lambda key: scale_layer(nets.policy_network.init(key), head,
-                                   net.policy_head_init_scale)
+    init = lambda key: strongly_typed(scale_layer(nets.policy_network.init(key), head,
+                                                  net.policy_head_init_scale))
     return nets.replace(policy_network=dataclasses.replace(nets.policy_network, init=init))
   return make
 
 
+def strongly_typed(params):
+  """params with no weak-typed leaf.
+
+  Brax's LogParam (the 'normal' distribution's log std) inits weak-typed; jit keys on weak
+  types, so Brax's evaluation would compile again once Adam's first update made it strong.
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+  return jax.tree.map(lambda x: x.astype(x.dtype), params)
+
+
 def scale_layer(params, path, scale):
   """Flax params with every leaf under params['params'][path] (kernel, bias) times scale."""
+  if scale == 1.0:
+    return params
   import jax  # pylint: disable=import-outside-toplevel
   prefix = ("params", *path)
   under = lambda keys: tuple(k.key for k in keys[:len(prefix)]) == prefix

@@ -8,8 +8,9 @@ from brax.training import acting
 import jax
 from jax import numpy as jp
 import numpy as np
+import pytest
 
-from detumble_jax import compat
+from detumble_jax import compat, experiment, policy, train
 
 
 def test_present_after_import():
@@ -72,21 +73,49 @@ class Drift(Env):
     return "none"
 
 
-def evaluation_compiles(evaluator_cls):
-  """How many programs three evaluations with committed params (as Brax's) compiled."""
+def evaluation_compiles(evaluator_cls, make_policy=None, params=None):
+  """How many programs evaluations with committed params (as Brax's) compiled: three with the
+  same params, or one with each of a list of params (as they come from training steps)."""
   env = brax_wrappers.EpisodeWrapper(brax_wrappers.VmapWrapper(Drift()), 5, 1)
-  make_policy = lambda gain: (lambda obs, key: (-gain * obs, {}))
+  if make_policy is None:
+    make_policy = lambda gain: (lambda obs, key: (-gain * obs, {}))
+    params = [jp.float32(0.5)] * 3
   ev = evaluator_cls(env, make_policy, num_eval_envs=2, episode_length=5, action_repeat=1,
                      key=jax.random.PRNGKey(0))
-  gain = jax.device_put(jp.float32(0.5), jax.local_devices()[0])
-  for _ in range(3):
-    ev.run_evaluation(gain, {})
+  for p in params:
+    ev.run_evaluation(jax.device_put(p, jax.local_devices()[0]), {})
   return ev._generate_eval_unroll._cache_size()  # pylint: disable=protected-access
 
 
 def test_committed_evaluator_compiles_its_evaluation_once():
   assert evaluation_compiles(acting.Evaluator) == 2  # Brax's own: the first call, then the rest
   assert evaluation_compiles(compat.committed_evaluator(acting.Evaluator)) == 1
+
+
+@pytest.mark.parametrize("distribution", policy.DISTRIBUTIONS)
+def test_policy_init_is_strongly_typed_so_evaluation_compiles_once(distribution):
+  """Brax's 'normal' policy inits its log std weak-typed and an update makes it strong, so
+  its evaluation compiled twice (jit keys on weak types); train.network_factory's init is not
+  weak-typed anywhere."""
+  from brax.training.acme import running_statistics, specs  # pylint: disable=import-outside-toplevel
+  from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
+  net = experiment.load("smoke").network
+  net.distribution = distribution
+  nets = train.network_factory(net)(1, 1)
+  params = nets.policy_network.init(jax.random.PRNGKey(0))
+  assert not any(jax.typeof(x).weak_type for x in jax.tree.leaves(params))
+  norm = running_statistics.init_state(specs.Array((1,), jp.float32))
+  stepped = jax.tree.map(lambda x: x + np.float32(0.0), params)  # what an update returns
+  make_policy = ppo_networks.make_inference_fn(nets)
+  runs = [(norm, params), (norm, stepped), (norm, stepped)]
+  assert evaluation_compiles(compat.committed_evaluator(acting.Evaluator), make_policy, runs) == 1
+  brax_params = ppo_networks.make_ppo_networks(
+      1, 1, distribution_type=distribution, noise_std_type="log").policy_network.init(
+          jax.random.PRNGKey(0))
+  if distribution == "normal":  # the cause: Brax's own init, evaluated before and after
+    runs = [(norm, brax_params), (norm, jax.tree.map(lambda x: x + np.float32(0.0), brax_params))]
+    assert evaluation_compiles(compat.committed_evaluator(acting.Evaluator), make_policy,
+                               runs) == 2
 
 
 COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"

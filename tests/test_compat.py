@@ -109,10 +109,10 @@ def test_policy_init_is_strongly_typed_so_evaluation_compiles_once(distribution)
   make_policy = ppo_networks.make_inference_fn(nets)
   runs = [(norm, params), (norm, stepped), (norm, stepped)]
   assert evaluation_compiles(compat.committed_evaluator(acting.Evaluator), make_policy, runs) == 1
-  brax_params = ppo_networks.make_ppo_networks(
-      1, 1, distribution_type=distribution, noise_std_type="log").policy_network.init(
-          jax.random.PRNGKey(0))
   if distribution == "normal":  # the cause: Brax's own init, evaluated before and after
+    brax_params = ppo_networks.make_ppo_networks(
+        1, 1, distribution_type=distribution, noise_std_type="log").policy_network.init(
+            jax.random.PRNGKey(0))
     runs = [(norm, brax_params), (norm, jax.tree.map(lambda x: x + np.float32(0.0), brax_params))]
     assert evaluation_compiles(compat.committed_evaluator(acting.Evaluator), make_policy,
                                runs) == 2

@@ -64,7 +64,7 @@ def test_checkpoint_loads_into_a_policy_that_acts(smoke_run):
   assert action.shape == (5, 20) and np.all(np.isfinite(action))
   assert not np.allclose(action[0], action[1])  # it reads its observation
   if checkpoints.read_config(smoke_run)["network"]["distribution"] == "tanh_normal":
-    assert np.all(np.abs(action) <= 1.0)  # a "normal" policy's mean is clipped by the env
+    assert np.all(np.abs(action) <= 1.0)  # the env clips a "normal" policy's mean instead
 
 
 def test_resume_after_first_checkpoint_matches_straight_run(smoke_run, tmp_path):

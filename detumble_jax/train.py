@@ -62,8 +62,8 @@ def network_factory(net):
         # 'normal': a state-independent std held as its log (positive at any step size)
         noise_std_type="log", init_noise_std=net.init_noise_std)
     head = policy.output_layer(net.distribution, len(net.policy_hidden))
-    init = lambda key: strongly_typed(scale_layer(nets.policy_network.init(key), head,
-                                                  net.policy_head_init_scale))
+    scale = net.policy_head_init_scale  # read now: net is a mutable ConfigDict
+    init = lambda key: strongly_typed(scale_layer(nets.policy_network.init(key), head, scale))
     return nets.replace(policy_network=dataclasses.replace(nets.policy_network, init=init))
   return make
 

@@ -3,7 +3,7 @@
 Brax 0.14.2's ppo.train calls `jax.device_put_replicated`, which jax removed in 0.10.0
 (it lives on as `jax._src.api.device_put_replicated` in 0.10/0.11, the GPU image's jax);
 and, on jax >= 0.9, ppo.train would compile its training epoch and its evaluation twice
-each (compile_once).
+each (compile_once), and its evaluation twice again for a weak-typed init (strongly_typed).
 """
 
 import contextlib
@@ -84,3 +84,12 @@ def compile_once():
     yield
   finally:
     jax.device_put_replicated, acting.Evaluator = saved
+
+
+def strongly_typed(params):
+  """params with no weak-typed leaf.
+
+  Brax's LogParam (the 'normal' distribution's log std) inits weak-typed; jit keys on weak
+  types, so Brax's evaluation would compile again once Adam's first update made it strong.
+  """
+  return jax.tree.map(lambda x: x.astype(x.dtype), params)

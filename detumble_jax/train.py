@@ -51,6 +51,7 @@ def network_factory(net):
   """The paper's policy and value MLPs for Brax PPO."""
   import jax  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
+  from detumble_jax import compat  # pylint: disable=import-outside-toplevel
 
   def make(*args, **kwargs):
     nets = ppo_networks.make_ppo_networks(
@@ -63,19 +64,10 @@ def network_factory(net):
         noise_std_type="log", init_noise_std=net.init_noise_std)
     head = policy.output_layer(net.distribution, len(net.policy_hidden))
     scale = net.policy_head_init_scale  # read now: net is a mutable ConfigDict
-    init = lambda key: strongly_typed(scale_layer(nets.policy_network.init(key), head, scale))
+    init = lambda key: compat.strongly_typed(
+        scale_layer(nets.policy_network.init(key), head, scale))
     return nets.replace(policy_network=dataclasses.replace(nets.policy_network, init=init))
   return make
-
-
-def strongly_typed(params):
-  """params with no weak-typed leaf.
-
-  Brax's LogParam (the 'normal' distribution's log std) inits weak-typed; jit keys on weak
-  types, so Brax's evaluation would compile again once Adam's first update made it strong.
-  """
-  import jax  # pylint: disable=import-outside-toplevel
-  return jax.tree.map(lambda x: x.astype(x.dtype), params)
 
 
 def scale_layer(params, path, scale):

@@ -95,8 +95,8 @@ def test_committed_evaluator_compiles_its_evaluation_once():
 @pytest.mark.parametrize("distribution", policy.DISTRIBUTIONS)
 def test_policy_init_is_strongly_typed_so_evaluation_compiles_once(distribution):
   """Brax's 'normal' policy inits its log std weak-typed and an update makes it strong, so
-  its evaluation compiled twice (jit keys on weak types); train.network_factory's init is not
-  weak-typed anywhere."""
+  its evaluation compiled twice (jit keys on weak types); train.network_factory's init
+  (compat.strongly_typed) is not weak-typed anywhere."""
   from brax.training.acme import running_statistics, specs  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
   net = experiment.load("smoke").network
@@ -105,17 +105,17 @@ def test_policy_init_is_strongly_typed_so_evaluation_compiles_once(distribution)
   params = nets.policy_network.init(jax.random.PRNGKey(0))
   assert not any(jax.typeof(x).weak_type for x in jax.tree.leaves(params))
   norm = running_statistics.init_state(specs.Array((1,), jp.float32))
-  stepped = jax.tree.map(lambda x: x + np.float32(0.0), params)  # what an update returns
+  updated = lambda p: jax.tree.map(lambda x: x + np.float32(0.0), p)  # strong, as Adam's
+  evaluator = compat.committed_evaluator(acting.Evaluator)
   make_policy = ppo_networks.make_inference_fn(nets)
-  runs = [(norm, params), (norm, stepped), (norm, stepped)]
-  assert evaluation_compiles(compat.committed_evaluator(acting.Evaluator), make_policy, runs) == 1
+  runs = [(norm, params), (norm, updated(params)), (norm, updated(params))]
+  assert evaluation_compiles(evaluator, make_policy, runs) == 1
   if distribution == "normal":  # the cause: Brax's own init, evaluated before and after
     brax_params = ppo_networks.make_ppo_networks(
         1, 1, distribution_type=distribution, noise_std_type="log").policy_network.init(
             jax.random.PRNGKey(0))
-    runs = [(norm, brax_params), (norm, jax.tree.map(lambda x: x + np.float32(0.0), brax_params))]
-    assert evaluation_compiles(compat.committed_evaluator(acting.Evaluator), make_policy,
-                               runs) == 2
+    runs = [(norm, brax_params), (norm, updated(brax_params))]
+    assert evaluation_compiles(evaluator, make_policy, runs) == 2
 
 
 COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"

@@ -17,6 +17,7 @@ import time
 from detumble_jax import policy
 
 EXIT_BAD_INPUT = 2
+EVAL_STREAM = 1  # folded into the PPO seed: the evaluations' own key
 
 
 def parse_args(argv):
@@ -118,20 +119,26 @@ def level_at(cfg, env_steps: int) -> float:
 
 
 class Recorder:
-  """Writes metrics.jsonl and the progress line; saves checkpoints at each evaluation."""
+  """Writes metrics.jsonl and the progress line; checkpoints and evaluates at each eval point.
 
-  def __init__(self, cfg, run_dir, done_before, quiet):
+  Brax evaluates before its first training step, so its evaluator's compile (38 s of the
+  paper run's first 100 s on an H100) delayed that step; here Brax runs no evaluation
+  (run_evals=False) and policy_params_fn evaluates with Brax's own Evaluator after each
+  epoch of updates: the first training step waits for its own compile only.
+  """
+
+  def __init__(self, cfg, run_dir, done_before, quiet, eval_env):
     from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
     self.cfg, self.run_dir, self.done_before, self.quiet = cfg, run_dir, done_before, quiet
+    self.eval_env, self.evaluator = eval_env, None
     self.mngr = checkpoints.manager(run_dir, cfg.run.keep_checkpoints)
     self.best_mngr = checkpoints.manager(run_dir / checkpoints.BEST_DIR, 1)
     self.best_score = best_score(run_dir)
-    self.pending = None  # (env steps, params, meta) saved, not yet evaluated
+    self.evaluated = {}  # eval metrics of the step just saved, for its progress row
     self.t0 = time.time()
 
   def save(self, current_step, make_policy, params):
-    """policy_params_fn: an Orbax checkpoint at every evaluation after the start."""
-    del make_policy
+    """policy_params_fn: an Orbax checkpoint and an evaluation at every eval point after the start."""
     from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
     if current_step == 0:
       return
@@ -139,39 +146,50 @@ class Recorder:
     meta = {"env_steps": steps, "num_timesteps": self.cfg.ppo.num_timesteps,
             "curriculum_level": level_at(self.cfg, steps), "wall_s": time.time() - self.t0}
     checkpoints.save(self.mngr, steps, params, meta)
-    self.pending = (steps, params, meta)
+    self.evaluated = self.evaluate(make_policy, params)
+    self.keep_if_best(steps, params, meta, self.evaluated)
 
-  def keep_if_best(self, row):
-    """Copies the checkpoint just evaluated into best/ when its evaluation beats the others.
+  def evaluate(self, make_policy, params) -> dict:
+    """Brax's evaluation of the deterministic policy (or not) on the eval env's episodes."""
+    import functools  # pylint: disable=import-outside-toplevel
+    import jax  # pylint: disable=import-outside-toplevel
+    from brax.training import acting  # pylint: disable=import-outside-toplevel
+    from detumble_jax import compat  # pylint: disable=import-outside-toplevel
+    from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
+    p = self.cfg.ppo
+    if self.evaluator is None:  # built at the first eval point, so its compile comes after the first epoch
+      episode_steps = self.cfg.env.timing.episode_steps
+      self.evaluator = compat.committed_evaluator(acting.Evaluator)(
+          wrap_for_training(self.eval_env, episode_steps, p.action_repeat),
+          functools.partial(make_policy, deterministic=p.deterministic_eval),
+          num_eval_envs=p.num_eval_envs, episode_length=episode_steps,
+          action_repeat=p.action_repeat,
+          key=jax.random.fold_in(jax.random.PRNGKey(p.seed), EVAL_STREAM))
+    return self.evaluator.run_evaluation(params, {})
 
-    Brax evaluates the parameters right after handing them to policy_params_fn, so the
-    eval row of a step scores the checkpoint saved at that step.
-    """
+  def keep_if_best(self, steps, params, meta, evaluated):
+    """Copies the checkpoint just evaluated into best/ when its evaluation beats the others."""
     from detumble_jax import checkpoints, metrics  # pylint: disable=import-outside-toplevel
-    if self.pending is None or self.pending[0] != row["env_steps"]:
-      return
-    finals = {k: row.get(f"eval/episode_final/{k}") for k in metrics.RESIDUALS}
+    finals = {k: evaluated.get(f"eval/episode_final/{k}") for k in metrics.RESIDUALS}
     if any(v is None for v in finals.values()):
       return
-    score = metrics.paper_ratio(finals)
-    steps, params, meta = self.pending
-    self.pending = None
+    score = metrics.paper_ratio({k: float(v) for k, v in finals.items()})
     if score < self.best_score:
       self.best_score = score
       checkpoints.save(self.best_mngr, steps, params, {**meta, "paper_ratio": score})
 
   def progress(self, current_step, metrics):
-    """progress_fn: one JSON line per evaluation (or training log) and a progress line."""
+    """progress_fn: one JSON line per eval point (or training log) and a progress line."""
     steps = self.done_before + int(current_step)
-    # Brax's training-episode logger reports 'episode/...' keys; evaluations 'eval/...'
+    # Brax's training-episode logger reports 'episode/...' keys; eval points 'training/...'
     source = "train" if any(k.startswith("episode/") for k in metrics) else "eval"
+    if source == "eval":
+      metrics, self.evaluated = {**metrics, **self.evaluated}, {}
     row = {"source": source, "env_steps": steps, "wall_s": time.time() - self.t0,
            "curriculum_level": level_at(self.cfg, steps)}
     row.update({k: float(v) for k, v in metrics.items() if _is_scalar(v)})
     with open(self.run_dir / "metrics.jsonl", "a") as f:
       f.write(json.dumps(row) + "\n")
-    if source == "eval":
-      self.keep_if_best(row)
     if source == "eval" and not self.quiet:
       print(progress_line(row, self.cfg.ppo.num_timesteps, self.done_before), flush=True)
 
@@ -251,10 +269,10 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
   eval_cfg.curriculum.fixed_level = 1.0  # evaluations use the full distribution
   interval = p.num_timesteps / max(p.num_evals - 1, 1)
   num_evals = max(2, math.ceil(remaining / interval) + 1)
-  recorder = Recorder(cfg, run_dir, done_before, quiet)
-  with compat.compile_once():  # the training epoch and the evaluation compile once each
+  recorder = Recorder(cfg, run_dir, done_before, quiet, DetumbleEnv(eval_cfg))
+  with compat.compile_once():  # the training epoch compiles once
     ppo.train(
-        eval_env=DetumbleEnv(eval_cfg), num_timesteps=remaining, num_evals=num_evals,
+        run_evals=False, num_timesteps=remaining, num_evals=num_evals,
         restore_params=None if restore is None else checkpoints.tree_to_params(restore),
         progress_fn=recorder.progress, policy_params_fn=recorder.save,
         log_training_metrics=cfg.run.get("log_training_metrics", True),

@@ -82,7 +82,9 @@ def config() -> config_dict.ConfigDict:
       normalize_observations=True,
       # Isaac Lab scales each step's reward by the policy dt (0.02 s).
       reward_scaling=0.02,
-      num_evals=11,  # evaluations (and checkpoints) over the run, the first at step 0
+      # Brax's count, the start included: 10 eval points (checkpoint + evaluation), one per
+      # tenth of the run; none at step 0 (train.Recorder evaluates after each interval)
+      num_evals=11,
       num_eval_envs=256,
       deterministic_eval=True,
       seed=0,

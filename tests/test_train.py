@@ -37,7 +37,8 @@ def test_smoke_run_writes_everything(smoke_run):
   assert meta["curriculum_level"] == 1.0
   evals = [r for r in rows(smoke_run) if r["source"] == "eval"]
   total, n = cfg["ppo"]["num_timesteps"], cfg["ppo"]["num_evals"]
-  assert [r["env_steps"] for r in evals] == [k * total // (n - 1) for k in range(n)]
+  # one per interval after the start: the first training step waits for no evaluation
+  assert [r["env_steps"] for r in evals] == [k * total // (n - 1) for k in range(1, n)]
   assert len(list((smoke_run / "checkpoints").iterdir())) == n - 1  # one per evaluation
   for key in ("eval/episode_reward", "eval/episode_reward/wide", "eval/episode_final/v_deb",
               "curriculum_level"):
@@ -48,7 +49,7 @@ def test_best_checkpoint_is_the_best_evaluated_one(smoke_run):
   """best/ holds the checkpoint whose evaluation had the lowest paper ratio, and the config."""
   scored = {r["env_steps"]: metrics.paper_ratio(
       {k: r[f"eval/episode_final/{k}"] for k in metrics.RESIDUALS})
-            for r in rows(smoke_run) if r["source"] == "eval" and r["env_steps"] > 0}
+            for r in rows(smoke_run) if r["source"] == "eval"}
   best_step = min(scored, key=scored.get)
   step, _, meta = checkpoints.latest(smoke_run / checkpoints.BEST_DIR)
   assert step == best_step and meta["paper_ratio"] == pytest.approx(scored[best_step])

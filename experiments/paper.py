@@ -5,10 +5,13 @@ then runs 5 epochs of 4 minibatches. In Brax's terms, with the paper's 4096 envs
   batch_size * num_minibatches = 1024 * 4 = 4096 unrolls = one 24-step unroll per env,
   so one Brax training step = 4096 x 24 = 98,304 env steps = one rsl_rl iteration;
   num_timesteps = 2000 x 98,304 = 196.6 M env steps; num_updates_per_batch = 5.
-What we run (faster on one H100, same minibatch size of 1024 x 24 samples):
-  16384 envs, batch_size 1024 x 16 minibatches = one 24-step unroll per env per
-  iteration = 393,216 env steps; 180 iterations = 70.8 M env steps, 5 epochs each
-  (14,400 minibatch updates against the paper's 40,000). The paper's own mapping:
+What we run (faster on one GPU, the same budget): 16384 envs, batch_size 1024 x 16
+  minibatches = one 24-step unroll per env per iteration = 393,216 env steps; 500
+  iterations = 196.6 M env steps, 5 epochs each: the paper's env steps, its 40,000
+  minibatch updates and its minibatch of 24,576 samples, in a quarter of the iterations.
+  180 iterations (70.8 M env steps, --set ppo.num_timesteps=70778880) trained both runs
+  shipped on 2026-12-15; over three seeds they ended at 25 to 90 times this budget's
+  paper ratio (README, Training runs). The paper's own mapping:
   `--set ppo.num_envs=4096 --set ppo.batch_size=1024 --set ppo.num_minibatches=4
   --set ppo.num_timesteps=196608000`.
 
@@ -17,17 +20,18 @@ KL 0.044 per update and a drifting deterministic policy): rsl_rl's adaptive-KL
 learning rate (1e-3 start, desired KL 0.01), entropy 1e-3.
 The action distribution is rsl_rl's, the paper's ("normal": one learned std per action,
 0.5 at init, the sample clipped by the env). Brax's default, tanh_normal, trained every run
-before the shipped one and left the arms holding a command that its jitter penalty paid for
+before 2026-12-15's normal one and left the arms holding a command that its jitter penalty paid for
 (README, "Why the arms hold a command"); the same run with tanh_normal scored paper ratio
-0.71 (results/training/2026-12-15-shipped-tanh), with normal 0.27 (checkpoints/paper).
+0.71 (results/training/2026-12-15-shipped-tanh), with normal 0.27
+(results/training/2026-12-15-shipped-normal), both at 180 iterations.
 Beyond the paper, two settings, first in the run shipped from commit ba78227 (2026-12-15):
   - the reward's system term at -0.5, r_fine's weight (rewards.system_penalty): the
     coupled system's P / M and I_c^-1 L_c. The same run without it (k = 8, 180 iterations,
     results/training/2026-12-15-k8-180it) ended at paper ratio 2.49, w_base 6.4e-3; with
     it, 0.71 (1000-episode replays, both tanh_normal), the end momentum |p| 0.15, |L| 0.07;
   - the MJX broad phase at k = 8 pairs per group (config.BROADPHASE_PAIRS), 1.15x the
-    throughput of all 51 pairs; no contact pair dropped in any evaluation of four runs.
-Every H100 run and what it changed: README, Training runs; their records: results/training/.
+    throughput of all 51 pairs; no contact pair dropped in any evaluation of seven runs.
+Every GPU run and what it changed: README, Training runs; their records: results/training/.
 """
 
 from ml_collections import config_dict
@@ -37,7 +41,7 @@ from detumble_jax.config import BROADPHASE_PAIRS, default_config
 NUM_ENVS = 16384
 UNROLL = 24
 MINIBATCHES = 16
-ITERATIONS = 180
+ITERATIONS = 500
 SYSTEM_WEIGHT = -0.5  # the system term, at r_fine's weight (w_v_fine, w_w_fine)
 
 

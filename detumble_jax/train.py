@@ -7,6 +7,7 @@
 import argparse
 import dataclasses
 import datetime
+import functools
 import json
 import math
 import os
@@ -150,8 +151,7 @@ class Recorder:
     self.keep_if_best(steps, params, meta, self.evaluated)
 
   def evaluate(self, make_policy, params) -> dict:
-    """Brax's evaluation of the deterministic policy (or not) on the eval env's episodes."""
-    import functools  # pylint: disable=import-outside-toplevel
+    """Brax's evaluation (deterministic policy per ppo.deterministic_eval) on fresh eval episodes."""
     import jax  # pylint: disable=import-outside-toplevel
     from brax.training import acting  # pylint: disable=import-outside-toplevel
     from detumble_jax import compat  # pylint: disable=import-outside-toplevel

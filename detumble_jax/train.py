@@ -19,6 +19,8 @@ from detumble_jax import policy
 
 EXIT_BAD_INPUT = 2
 EVAL_STREAM = 1  # folded into the PPO seed: the evaluations' own key
+# Triton GEMM off: 1.04x (H100) and 1.05x (H200) PPO env steps/s (README, Benchmark).
+GPU_XLA_FLAGS = ("--xla_gpu_triton_gemm_any=False",)
 
 
 def parse_args(argv):
@@ -32,6 +34,16 @@ def parse_args(argv):
                  help="override a config value by dotted name, e.g. ppo.learning_rate=1e-3")
   p.add_argument("--quiet", action="store_true", help="no progress lines")
   return p.parse_args(argv)
+
+
+def set_gpu_xla_flags() -> str:
+  """Adds GPU_XLA_FLAGS to $XLA_FLAGS (before any backend starts), leaving the user's own."""
+  flags = os.environ.get("XLA_FLAGS", "")
+  for flag in GPU_XLA_FLAGS:
+    if flag.split("=")[0] not in flags:
+      flags = f"{flags} {flag}".strip()
+  os.environ["XLA_FLAGS"] = flags
+  return flags
 
 
 def enable_compile_cache() -> str:
@@ -287,6 +299,7 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
 def main(argv=None) -> int:
   """Entry point: one clear error line and exit code 2 on bad input."""
   args = parse_args(sys.argv[1:] if argv is None else argv)
+  set_gpu_xla_flags()
   from detumble_jax import checkpoints, experiment, model  # pylint: disable=import-outside-toplevel
   try:
     run_dir = run(args)

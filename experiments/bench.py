@@ -98,6 +98,7 @@ def main(argv=None) -> int:
   import jax  # pylint: disable=import-outside-toplevel
   import detumble_jax  # pylint: disable=import-outside-toplevel
   from detumble_jax import experiment, train  # pylint: disable=import-outside-toplevel
+  train.set_gpu_xla_flags()
   train.enable_compile_cache()
   dev = jax.devices()[0]
   cfg = experiment.load("paper")

@@ -125,6 +125,15 @@ def test_missing_run_directory_is_a_clear_error(tmp_path, capsys):
   assert "no config.json" in capsys.readouterr().err
 
 
+def test_gpu_xla_flags_are_added_and_never_replace_the_users(monkeypatch):
+  monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_triton_gemm_any=True --xla_dump_to=/tmp/x")
+  assert train.set_gpu_xla_flags() == "--xla_gpu_triton_gemm_any=True --xla_dump_to=/tmp/x"
+  monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
+  assert train.set_gpu_xla_flags() == "--xla_dump_to=/tmp/x " + " ".join(train.GPU_XLA_FLAGS)
+  monkeypatch.delenv("XLA_FLAGS")
+  assert train.set_gpu_xla_flags() == " ".join(train.GPU_XLA_FLAGS)
+
+
 def test_config_saved_before_a_key_existed_replays_as_it_ran():
   """A saved env without the keys added later gets their old behaviour, not today's default."""
   saved = json.loads(experiment.to_json(experiment.load("paper")))

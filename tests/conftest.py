@@ -2,6 +2,9 @@
 
 import os
 import pathlib
+import pickle
+import subprocess
+import sys
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite is compile-bound (tiny batches, MJX programs): XLA:CPU's backend optimisations
@@ -18,6 +21,39 @@ def xla_cache(tmp_path_factory):
   jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("xla")))
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
   yield
+
+
+ROOT = pathlib.Path(__file__).parents[1]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def signal_training(request, tmp_path_factory):
+  """A callable that waits for the `signal` training, started in a subprocess with the session.
+
+  It runs beside the compile-bound tests, on the other core, and without this file's
+  --xla_backend_optimization_level=0, which saves seconds of compile but runs MJX about
+  four times slower there. Not started when test_learning_signal is not selected.
+  """
+  if not any(item.path.name == "test_learning_signal.py" for item in request.session.items):
+    yield None
+    return
+  out = tmp_path_factory.mktemp("signal") / "params.pkl"
+  flags = os.environ.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
+  child_env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
+  log = out.with_suffix(".log")
+  with open(log, "w") as f:
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.signal", "--params", str(out)],
+                            cwd=ROOT, env=child_env, stdout=f, stderr=subprocess.STDOUT)
+
+  def result():
+    assert proc.wait() == 0, f"experiments.signal failed:\n{log.read_text()[-3000:]}"
+    with open(out, "rb") as f:
+      return pickle.load(f)
+
+  yield result
+  if proc.poll() is None:
+    proc.kill()
+    proc.wait()
 
 
 @pytest.fixture(scope="session")

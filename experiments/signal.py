@@ -78,16 +78,12 @@ def trained_params(cfg) -> list:
   return trees
 
 
-def replay_returns(cfg, pol) -> np.ndarray:
-  """Returns of episodes 0..EPISODES-1 of the protocol's draws (seed 0) on C MuJoCo."""
-  from detumble_jax import eval as eval_lib, replay  # pylint: disable=import-outside-toplevel
-  rp = replay.Replayer(cfg.env)
-  steps = cfg.env.timing.episode_steps
-  out = []
-  for i in range(EPISODES):
-    draw, noise = eval_lib.episode_inputs(rp, 0, i, steps, False)
-    out.append(np.nansum(replay.run_episode(rp, draw, pol, noise, steps)["reward"]))
-  return np.array(out)
+def replay_returns(cfg, kind, mlp=None) -> np.ndarray:
+  """Returns of episodes 0..EPISODES-1 of the protocol's draws (seed 0) on C MuJoCo, as
+  `python -m detumble_jax.eval --policy KIND` plays and scores them (one process)."""
+  from detumble_jax import eval as eval_lib  # pylint: disable=import-outside-toplevel
+  init_args = (cfg.env.to_dict(), kind, mlp, cfg.env.timing.episode_steps, 0, False)
+  return eval_lib.collect(eval_lib.run_episodes(init_args, EPISODES, 1))["return"]
 
 
 def paired_gain(a, b) -> tuple:
@@ -99,8 +95,8 @@ def paired_gain(a, b) -> tuple:
 def gains(cfg, trees) -> dict:
   """{'step0', 'trained'}: (gain over the zero action, its standard error) on the replay."""
   from detumble_jax import policy  # pylint: disable=import-outside-toplevel
-  zero = replay_returns(cfg, policy.ZeroPolicy())
-  return {name: paired_gain(replay_returns(cfg, policy.from_tree(tree, cfg)), zero)
+  zero = replay_returns(cfg, "zero")
+  return {name: paired_gain(replay_returns(cfg, "ppo", policy.from_tree(tree, cfg)), zero)
           for name, (_, tree) in (("step0", trees[0]), ("trained", trees[-1]))}
 
 

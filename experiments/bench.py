@@ -71,9 +71,9 @@ def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
   train.schedule(cfg, 0)
   stamps = []
   t0 = time.time()
-  with compat.compile_once():  # as train.train_with_brax runs it
+  with compat.compile_once():  # as train.train_with_brax runs it, training-episode logging included
     ppo.train(num_timesteps=p.num_timesteps, num_evals=iterations + 1, run_evals=False,
-              log_training_metrics=False,
+              log_training_metrics=cfg.run.log_training_metrics, training_metrics_steps=per_iter,
               progress_fn=lambda step, m: stamps.append((time.time() - t0, step, dict(m))),
               **train.ppo_train_args(cfg))
   sps = [float(m["training/sps"]) for _, _, m in stamps if "training/sps" in m]
@@ -81,7 +81,8 @@ def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
   return {"num_envs": num_envs, "iterations": iterations, "env_steps_per_iteration": per_iter,
           "first_epoch_wall_s": stamps[0][0] if stamps else None,
           "env_steps_per_s": sum(steady) / len(steady) if steady else None,
-          "env_steps_per_s_each_epoch": sps, "overrides": list(overrides)}
+          "env_steps_per_s_each_epoch": sps, "overrides": list(overrides),
+          "log_training_metrics": bool(cfg.run.log_training_metrics)}
 
 
 def main(argv=None) -> int:

@@ -33,7 +33,9 @@ def load(name: str) -> config_dict.ConfigDict:
 
 
 def _parse(text: str):
-  """A Python literal if the text is one, else the text itself."""
+  """A Python literal if the text is one ('true' and 'false' too, as shells write them), else the text."""
+  if text.strip().lower() in ("true", "false"):
+    return text.strip().lower() == "true"
   try:
     return ast.literal_eval(text)
   except (ValueError, SyntaxError):

@@ -104,6 +104,13 @@ def test_bad_input_is_one_line_and_exit_2(argv, message, capsys):
   assert message in err and len(err.splitlines()) == 1, err
 
 
+@pytest.mark.parametrize("text, value", [("false", False), ("True", True), ("False", False)])
+def test_set_reads_booleans_as_python_and_shells_write_them(text, value):
+  cfg = experiment.load("smoke")
+  experiment.apply_override(cfg, f"run.log_training_metrics={text}")
+  assert cfg.run.log_training_metrics is value
+
+
 def test_corrupt_checkpoint_is_a_clear_error(smoke_run, tmp_path, capsys):
   broken = tmp_path / "broken"
   shutil.copytree(smoke_run, broken)

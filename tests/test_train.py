@@ -43,6 +43,8 @@ def test_smoke_run_writes_everything(smoke_run):
   for key in ("eval/episode_reward", "eval/episode_reward/wide", "eval/episode_final/v_deb",
               "curriculum_level"):
     assert key in evals[-1], key
+  trained = [r for r in rows(smoke_run) if r["source"] == "train"]  # run.log_training_metrics
+  assert any("episode/sum_reward" in r and "episode/reward/fine" in r for r in trained)
 
 
 def test_best_checkpoint_is_the_best_evaluated_one(smoke_run):

@@ -85,6 +85,31 @@ def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
           "log_training_metrics": bool(cfg.run.log_training_metrics)}
 
 
+def bench_episode_logging(cfg, repeats: int = 20) -> dict:
+  """Host time of Brax's training-episode logger on one training step's episode metrics.
+
+  With ppo log_training_metrics, Brax's training step hands every (unroll x envs) episode
+  metric to this host callback; the accelerator waits for the copy and for this time.
+  """
+  import numpy as np  # pylint: disable=import-outside-toplevel
+  from brax.training import logger  # pylint: disable=import-outside-toplevel
+  from detumble_jax.env import METRIC_KEYS  # pylint: disable=import-outside-toplevel
+  p = cfg.ppo
+  shape = (p.batch_size * p.num_minibatches // p.num_envs * p.unroll_length, p.num_envs)
+  rng = np.random.default_rng(0)
+  metrics = {k: rng.random(shape, dtype=np.float32)
+             for k in ("sum_reward", "length", *METRIC_KEYS)}
+  dones = (rng.random(shape) < 1.0 / cfg.env.timing.episode_steps).astype(np.float32)
+  agg = logger.EpisodeMetricsLogger(steps_between_logging=2**62, progress_fn=None)
+  agg.update_episode_metrics(metrics, dones, {})  # warm-up
+  t = time.time()
+  for _ in range(repeats):
+    agg.update_episode_metrics(metrics, dones, {})
+  return {"host_ms_per_training_step": (time.time() - t) / repeats * 1e3,
+          "bytes_per_training_step": int(sum(v.nbytes for v in metrics.values())),
+          "num_envs": p.num_envs, "steps_per_env": shape[0], "metrics": len(metrics)}
+
+
 def main(argv=None) -> int:
   """Runs the benchmark and writes its JSON."""
   p = argparse.ArgumentParser(prog="python -m experiments.bench")
@@ -114,6 +139,8 @@ def main(argv=None) -> int:
   out.mkdir(parents=True, exist_ok=True)
   tag = f"-{args.tag}" if args.tag else ""
   name = f"{dev.device_kind.replace(' ', '_')}-{datetime.date.today().isoformat()}{tag}.json"
+  result["episode_logging"] = bench_episode_logging(cfg)
+  print(json.dumps(result["episode_logging"]), flush=True)
   for n in args.envs:
     result["physics"].append(bench_physics(env, n, args.physics_steps))
     print(json.dumps(result["physics"][-1]), flush=True)

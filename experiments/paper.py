@@ -95,7 +95,8 @@ def config() -> config_dict.ConfigDict:
   ))
   # log_training_metrics: training-episode rows in metrics.jsonl. Off by default (Brax's
   # default too): Brax hands every step's (unroll x envs) episode metrics to a host callback,
-  # 38 MB and 15 ms of host work per training step of the paper's 393,216 env steps, while
-  # the GPU waits. The evaluation rows carry every reward term and residual without it.
+  # 38 MB and (experiments.bench, a 2-core CPU) 15 ms of host work per training step of
+  # 393,216 env steps, while the GPU waits. The evaluation rows carry every reward term and
+  # residual without it.
   c.run = config_dict.ConfigDict(dict(keep_checkpoints=3, log_training_metrics=False))
   return c

@@ -87,15 +87,15 @@ def _restore_latest(run_dir, **items):
   run_dir = pathlib.Path(run_dir)
   if not (run_dir / CKPT_DIR).is_dir():
     raise CheckpointError(f"no checkpoints in {run_dir}")
-  mngr = ocp.CheckpointManager(run_dir.resolve() / CKPT_DIR)
-  step = mngr.latest_step()
-  if step is None:
-    raise CheckpointError(f"no complete checkpoint in {run_dir / CKPT_DIR}")
-  try:
-    return step, mngr.restore(step, args=ocp.args.Composite(**items))
-  except Exception as e:  # orbax raises many types for damaged files
-    raise CheckpointError(f"checkpoint {run_dir / CKPT_DIR / str(step)} is unreadable: "
-                          f"{type(e).__name__}") from e
+  with ocp.CheckpointManager(run_dir.resolve() / CKPT_DIR) as mngr:  # closed: no stray threads
+    step = mngr.latest_step()
+    if step is None:
+      raise CheckpointError(f"no complete checkpoint in {run_dir / CKPT_DIR}")
+    try:
+      return step, mngr.restore(step, args=ocp.args.Composite(**items))
+    except Exception as e:  # orbax raises many types for damaged files
+      raise CheckpointError(f"checkpoint {run_dir / CKPT_DIR / str(step)} is unreadable: "
+                            f"{type(e).__name__}") from e
 
 
 def read_config(run_dir) -> dict:

@@ -5,6 +5,7 @@
 """
 
 import argparse
+import contextlib
 import dataclasses
 import datetime
 import functools
@@ -162,6 +163,11 @@ class Recorder:
     self.evaluated = self.evaluate(make_policy, params)
     self.keep_if_best(steps, params, meta, self.evaluated)
 
+  def close(self):
+    """Closes the checkpoint managers (Orbax's threads and event loops)."""
+    self.mngr.close()
+    self.best_mngr.close()
+
   def evaluate(self, make_policy, params) -> dict:
     """Brax's evaluation (deterministic policy per ppo.deterministic_eval) on fresh eval episodes."""
     import jax  # pylint: disable=import-outside-toplevel
@@ -282,7 +288,7 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
   interval = p.num_timesteps / max(p.num_evals - 1, 1)
   num_evals = max(2, math.ceil(remaining / interval) + 1)
   recorder = Recorder(cfg, run_dir, done_before, quiet, DetumbleEnv(eval_cfg))
-  with compat.compile_once():  # the training epoch compiles once
+  with compat.compile_once(), contextlib.closing(recorder):  # the training epoch compiles once
     ppo.train(
         run_evals=False, num_timesteps=remaining, num_evals=num_evals,
         restore_params=None if restore is None else checkpoints.tree_to_params(restore),

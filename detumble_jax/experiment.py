@@ -34,8 +34,9 @@ def load(name: str) -> config_dict.ConfigDict:
 
 def _parse(text: str):
   """A Python literal if the text is one ('true' and 'false' too, as shells write them), else the text."""
-  if text.strip().lower() in ("true", "false"):
-    return text.strip().lower() == "true"
+  word = text.strip().lower()
+  if word in ("true", "false"):
+    return word == "true"
   try:
     return ast.literal_eval(text)
   except (ValueError, SyntaxError):

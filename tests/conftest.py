@@ -81,11 +81,17 @@ def step(env):
   return committed(jax.jit(env.step))
 
 
+# XLA:CPU's default level, for the one program that runs long: test_env and test_baseline step
+# 8 envs through two 750-step episodes, where level 0's code runs 5.7 times slower (0.080 s
+# against 0.014 s a step on a 2-core machine) and level 3 compiles 11 s longer (43 s).
+RUNTIME_BOUND = {"xla_backend_optimization_level": 3}
+
+
 @pytest.fixture(scope="session")
 def vstep(env):
-  """jit(vmap(env.step)), compiled once per batch size for every test module."""
+  """jit(vmap(env.step)), compiled optimised once per batch size for every test module."""
   import jax  # pylint: disable=import-outside-toplevel
-  return committed(jax.jit(jax.vmap(env.step)))
+  return committed(jax.jit(jax.vmap(env.step), compiler_options=RUNTIME_BOUND))
 
 
 @pytest.fixture(scope="session")

@@ -56,6 +56,11 @@ def bench_physics(env, num_envs: int, steps: int) -> dict:
           "compile_s": compile_s, "finite": bool(jp.all(jp.isfinite(out.obs)))}
 
 
+def env_steps_per_training_step(p) -> int:
+  """Env steps of one Brax PPO training step: batch_size x num_minibatches unrolls."""
+  return p.batch_size * p.num_minibatches * p.unroll_length
+
+
 def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
   """End-to-end PPO env-steps/s (steady epochs) and time to the first training step."""
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
@@ -66,7 +71,7 @@ def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
   p.num_envs, p.batch_size = num_envs, num_envs // p.num_minibatches
   for o in overrides:
     experiment.apply_override(cfg, o)
-  per_iter = p.batch_size * p.num_minibatches * p.unroll_length
+  per_iter = env_steps_per_training_step(p)
   p.num_timesteps = per_iter * iterations
   train.schedule(cfg, 0)
   stamps = []
@@ -95,7 +100,7 @@ def bench_episode_logging(cfg, repeats: int = 20) -> dict:
   from brax.training import logger  # pylint: disable=import-outside-toplevel
   from detumble_jax.env import METRIC_KEYS  # pylint: disable=import-outside-toplevel
   p = cfg.ppo
-  shape = (p.batch_size * p.num_minibatches // p.num_envs * p.unroll_length, p.num_envs)
+  shape = (env_steps_per_training_step(p) // p.num_envs, p.num_envs)
   rng = np.random.default_rng(0)
   metrics = {k: rng.random(shape, dtype=np.float32)
              for k in ("sum_reward", "length", *METRIC_KEYS)}

@@ -1,10 +1,11 @@
-"""Shared, expensive fixtures: one env and one smoke training run per test session."""
+"""Shared, expensive fixtures: one env, and the smoke, KL-probe and signal runs started in the background."""
 
 import os
 import pathlib
 import pickle
 import subprocess
 import sys
+import threading
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite is compile-bound (tiny batches, MJX programs): XLA:CPU's backend optimisations
@@ -15,45 +16,120 @@ import pytest  # pylint: disable=wrong-import-position
 
 
 @pytest.fixture(scope="session", autouse=True)
-def xla_cache(tmp_path_factory):
+def xla_cache(tmp_path_factory) -> pathlib.Path:
   """A persistent compile cache private to this test session (CPU programs compile slowly)."""
   import jax  # pylint: disable=import-outside-toplevel
-  jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("xla")))
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-  yield
+  path = tmp_path_factory.mktemp("xla")
+  jax.config.update("jax_compilation_cache_dir", str(path))
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+  yield path
 
 
+CACHE_MIN_COMPILE_S = 0.5
 ROOT = pathlib.Path(__file__).parents[1]
 
 
-@pytest.fixture(scope="session", autouse=True)
-def signal_training(request, tmp_path_factory):
-  """A callable that waits for the `signal` training, started in a subprocess with the session.
+class Chain:
+  """`python -m` commands run one after another in subprocesses, in a thread of their own.
 
-  It runs beside the compile-bound tests, on the other core, and without this file's
-  --xla_backend_optimization_level=0, which saves seconds of compile but runs MJX about
-  four times slower there. Not started when test_learning_signal is not selected.
+  The suite is compile-bound and XLA:CPU compiles mostly on one core: these runs compile
+  on the other core while the tests go on. A failed command stops the chain.
   """
-  if not any(item.path.name == "test_learning_signal.py" for item in request.session.items):
+
+  def __init__(self, commands, log: pathlib.Path, env: dict):
+    self.log, self.env = log, env
+    self.commands = list(commands)
+    self.done = [threading.Event() for _ in self.commands]
+    self.returncodes = [None] * len(self.commands)
+    self.proc = None
+    self.stopped = False
+    threading.Thread(target=self._run, daemon=True).start()
+
+  def _run(self):
+    with open(self.log, "w") as f:
+      for i, argv in enumerate(self.commands):
+        if not self.stopped:
+          f.write(f"$ python -m {' '.join(argv)}\n")
+          f.flush()
+          self.proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=ROOT, env=self.env,
+                                       stdout=f, stderr=subprocess.STDOUT)
+          self.returncodes[i] = self.proc.wait()
+          self.stopped = self.returncodes[i] != 0
+        self.done[i].set()
+
+  def wait(self, i: int):
+    """Blocks until command i has ended; fails the test unless it and those before it passed."""
+    self.done[i].wait()
+    assert self.returncodes[:i + 1] == [0] * (i + 1), (
+        f"background `python -m {' '.join(self.commands[i])}` failed:\n{self.log.read_text()[-3000:]}")
+
+  def kill(self):
+    """Ends the running command and skips the rest."""
+    self.stopped = True
+    if self.proc is not None and self.proc.poll() is None:
+      self.proc.kill()
+
+
+def selected(request, name: str) -> bool:
+  """Whether any selected test uses the fixture `name`."""
+  return any(name in getattr(item, "fixturenames", ()) for item in request.session.items)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def signal_chain(request, tmp_path_factory):
+  """The `signal` training, started in a subprocess with the session.
+
+  It runs without this file's --xla_backend_optimization_level=0, which saves seconds of
+  compile but runs MJX about four times slower there. Not started when no selected test
+  needs it.
+  """
+  if not selected(request, "signal_training"):
     yield None
     return
   out = tmp_path_factory.mktemp("signal") / "params.pkl"
   flags = os.environ.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
-  child_env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
-  log = out.with_suffix(".log")
-  with open(log, "w") as f:
-    proc = subprocess.Popen([sys.executable, "-m", "experiments.signal", "--params", str(out)],
-                            cwd=ROOT, env=child_env, stdout=f, stderr=subprocess.STDOUT)
+  chain = Chain([["experiments.signal", "--params", str(out)]], out.with_suffix(".log"),
+                dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip()))
+  chain.out = out
+  yield chain
+  chain.kill()
 
-  def result():
-    assert proc.wait() == 0, f"experiments.signal failed:\n{log.read_text()[-3000:]}"
-    with open(out, "rb") as f:
-      return pickle.load(f)
 
-  yield result
-  if proc.poll() is None:
-    proc.kill()
-    proc.wait()
+@pytest.fixture(scope="session")
+def signal_training(signal_chain) -> list:
+  """[(env_steps, params tree)] of the `signal` training, step 0 first."""
+  signal_chain.wait(0)
+  with open(signal_chain.out, "rb") as f:
+    return pickle.load(f)
+
+
+SMOKE, KL_PROBE = 0, 1  # the commands of the smoke chain
+KL_PROBE_VARIANTS = ("2:1e-6", "2:1e-2")  # minibatches:learning rate, a slow and a fast one
+
+
+@pytest.fixture(scope="session", autouse=True)
+def smoke_chain(request, tmp_path_factory, xla_cache):
+  """`--exp smoke` training, then the KL probe from it, started with the session.
+
+  They share this session's compile cache, so the tests that load or resume the smoke
+  run find its evaluation program compiled. Not started when no selected test needs them.
+  """
+  if not (selected(request, "smoke_run") or selected(request, "kl_probe_run")):
+    yield None
+    return
+  root = tmp_path_factory.mktemp("smoke")
+  commands = [["detumble_jax.train", "--exp", "smoke", "--out", str(root / "run"), "--quiet"],
+              ["experiments.kl_probe", "--checkpoint", str(root / "run"), "--envs", "8",
+               "--iterations", "1", "--variant", *KL_PROBE_VARIANTS,
+               "--out", str(root / "kl.json")]]
+  if not selected(request, "kl_probe_run"):
+    commands = commands[:KL_PROBE]
+  chain = Chain(commands, root / "chain.log", dict(
+      os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(xla_cache),
+      JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=str(CACHE_MIN_COMPILE_S)))
+  chain.root = root
+  yield chain
+  chain.kill()
 
 
 @pytest.fixture(scope="session")
@@ -102,9 +178,14 @@ def vreset(env):
 
 
 @pytest.fixture(scope="session")
-def smoke_run(tmp_path_factory) -> pathlib.Path:
-  """The run directory of one `--exp smoke` training (a few seconds of PPO on the CPU)."""
-  from detumble_jax import train  # pylint: disable=import-outside-toplevel
-  out = tmp_path_factory.mktemp("smoke") / "run"
-  assert train.main(["--exp", "smoke", "--out", str(out), "--quiet"]) == 0
-  return out
+def smoke_run(smoke_chain) -> pathlib.Path:
+  """The run directory of `python -m detumble_jax.train --exp smoke` (a few seconds of PPO)."""
+  smoke_chain.wait(SMOKE)
+  return smoke_chain.root / "run"
+
+
+@pytest.fixture(scope="session")
+def kl_probe_run(smoke_chain) -> pathlib.Path:
+  """The JSON that `python -m experiments.kl_probe` wrote for KL_PROBE_VARIANTS on the smoke run."""
+  smoke_chain.wait(KL_PROBE)
+  return smoke_chain.root / "kl.json"

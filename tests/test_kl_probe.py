@@ -5,12 +5,12 @@ import json
 from experiments import kl_probe
 
 
-def test_higher_rate_moves_the_policy_further(smoke_run, tmp_path):
-  out = tmp_path / "kl.json"
-  argv = ["--checkpoint", str(smoke_run), "--envs", "8", "--iterations", "1",
-          "--variant", "2:1e-6", "2:1e-2", "--out", str(out)]
-  assert kl_probe.main(argv) == 0
-  slow, fast = (v["rows"][-1]["training/kl_mean"] for v in json.loads(out.read_text())["variants"])
+def test_higher_rate_moves_the_policy_further(kl_probe_run):
+  """conftest's smoke chain ran the CLI on the smoke run with a slow and a fast variant."""
+  variants = json.loads(kl_probe_run.read_text())["variants"]
+  (mb_slow, lr_slow), (mb_fast, lr_fast) = ((v["minibatches"], v["learning_rate"]) for v in variants)
+  assert mb_slow == mb_fast and lr_fast >= 1e4 * lr_slow
+  slow, fast = (v["rows"][-1]["training/kl_mean"] for v in variants)
   # one Adam step moves each parameter by about the rate, so 1e4 x the rate is far more KL
   assert 0.0 <= slow < fast and fast > 100 * slow
 

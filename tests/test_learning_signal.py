@@ -5,7 +5,7 @@ PPO through train.ppo_train_args, the env, wrapper, networks and PPO settings th
 `python -m detumble_jax.train` passes, without its checkpoints and evaluations (the
 evaluation's compile would add about 45 s). Then the trained policy (Brax's deterministic
 action, NumPy) and the zero action play the same 64 episodes on the C MuJoCo replayer.
-The training runs in conftest's signal_training subprocess, started with the session.
+The training runs in conftest's signal_chain subprocess, started with the session.
 """
 
 from experiments import signal
@@ -14,7 +14,7 @@ MIN_Z = 3.0  # standard errors of the paired difference, fixed before any run
 
 
 def test_trained_policy_beats_the_zero_action(signal_training):
-  trees = signal_training()
+  trees = signal_training
   cfg = signal.config()
   assert trees[0][0] == 0 and trees[-1][0] == cfg.ppo.num_timesteps
   g = signal.gains(cfg, trees)

@@ -15,6 +15,10 @@ os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_opt
 import pytest  # pylint: disable=wrong-import-position
 
 
+CACHE_MIN_COMPILE_S = 0.5
+ROOT = pathlib.Path(__file__).parents[1]
+
+
 @pytest.fixture(scope="session", autouse=True)
 def xla_cache(tmp_path_factory) -> pathlib.Path:
   """A persistent compile cache private to this test session (CPU programs compile slowly)."""
@@ -25,19 +29,16 @@ def xla_cache(tmp_path_factory) -> pathlib.Path:
   yield path
 
 
-CACHE_MIN_COMPILE_S = 0.5
-ROOT = pathlib.Path(__file__).parents[1]
-
-
 class Chain:
   """`python -m` commands run one after another in subprocesses, in a thread of their own.
 
   The suite is compile-bound and XLA:CPU compiles mostly on one core: these runs compile
-  on the other core while the tests go on. A failed command stops the chain.
+  on the other core while the tests go on. A failed command stops the chain. The commands
+  write their outputs under `root`, which also holds the chain's log.
   """
 
-  def __init__(self, commands, log: pathlib.Path, env: dict):
-    self.log, self.env = log, env
+  def __init__(self, root: pathlib.Path, commands, env: dict):
+    self.root, self.log, self.env = root, root / "chain.log", env
     self.commands = list(commands)
     self.done = [threading.Event() for _ in self.commands]
     self.returncodes = [None] * len(self.commands)
@@ -60,19 +61,24 @@ class Chain:
   def wait(self, i: int):
     """Blocks until command i has ended; fails the test unless it and those before it passed."""
     self.done[i].wait()
-    assert self.returncodes[:i + 1] == [0] * (i + 1), (
-        f"background `python -m {' '.join(self.commands[i])}` failed:\n{self.log.read_text()[-3000:]}")
+    failed = [j for j in range(i + 1) if self.returncodes[j] != 0]
+    assert not failed, (f"background `python -m {' '.join(self.commands[failed[0]])}` failed:\n"
+                        f"{self.log.read_text()[-3000:]}")
 
   def kill(self):
     """Ends the running command and skips the rest."""
     self.stopped = True
     if self.proc is not None and self.proc.poll() is None:
       self.proc.kill()
+      self.proc.wait()
 
 
 def selected(request, name: str) -> bool:
   """Whether any selected test uses the fixture `name`."""
   return any(name in getattr(item, "fixturenames", ()) for item in request.session.items)
+
+
+SIGNAL_PARAMS = "params.pkl"  # the signal training's pickled trees, in its chain's root
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -86,11 +92,10 @@ def signal_chain(request, tmp_path_factory):
   if not selected(request, "signal_training"):
     yield None
     return
-  out = tmp_path_factory.mktemp("signal") / "params.pkl"
+  root = tmp_path_factory.mktemp("signal")
   flags = os.environ.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
-  chain = Chain([["experiments.signal", "--params", str(out)]], out.with_suffix(".log"),
+  chain = Chain(root, [["experiments.signal", "--params", str(root / SIGNAL_PARAMS)]],
                 dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip()))
-  chain.out = out
   yield chain
   chain.kill()
 
@@ -99,11 +104,12 @@ def signal_chain(request, tmp_path_factory):
 def signal_training(signal_chain) -> list:
   """[(env_steps, params tree)] of the `signal` training, step 0 first."""
   signal_chain.wait(0)
-  with open(signal_chain.out, "rb") as f:
+  with open(signal_chain.root / SIGNAL_PARAMS, "rb") as f:
     return pickle.load(f)
 
 
 SMOKE, KL_PROBE = 0, 1  # the commands of the smoke chain
+SMOKE_RUN, KL_PROBE_JSON = "run", "kl.json"  # their outputs, in the chain's root
 KL_PROBE_VARIANTS = ("2:1e-6", "2:1e-2")  # minibatches:learning rate, a slow and a fast one
 
 
@@ -118,16 +124,15 @@ def smoke_chain(request, tmp_path_factory, xla_cache):
     yield None
     return
   root = tmp_path_factory.mktemp("smoke")
-  commands = [["detumble_jax.train", "--exp", "smoke", "--out", str(root / "run"), "--quiet"],
-              ["experiments.kl_probe", "--checkpoint", str(root / "run"), "--envs", "8",
-               "--iterations", "1", "--variant", *KL_PROBE_VARIANTS,
-               "--out", str(root / "kl.json")]]
+  run = str(root / SMOKE_RUN)
+  commands = [["detumble_jax.train", "--exp", "smoke", "--out", run, "--quiet"],
+              ["experiments.kl_probe", "--checkpoint", run, "--envs", "8", "--iterations", "1",
+               "--variant", *KL_PROBE_VARIANTS, "--out", str(root / KL_PROBE_JSON)]]
   if not selected(request, "kl_probe_run"):
     commands = commands[:KL_PROBE]
-  chain = Chain(commands, root / "chain.log", dict(
+  chain = Chain(root, commands, dict(
       os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(xla_cache),
       JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=str(CACHE_MIN_COMPILE_S)))
-  chain.root = root
   yield chain
   chain.kill()
 
@@ -181,11 +186,11 @@ def vreset(env):
 def smoke_run(smoke_chain) -> pathlib.Path:
   """The run directory of `python -m detumble_jax.train --exp smoke` (a few seconds of PPO)."""
   smoke_chain.wait(SMOKE)
-  return smoke_chain.root / "run"
+  return smoke_chain.root / SMOKE_RUN
 
 
 @pytest.fixture(scope="session")
 def kl_probe_run(smoke_chain) -> pathlib.Path:
   """The JSON that `python -m experiments.kl_probe` wrote for KL_PROBE_VARIANTS on the smoke run."""
   smoke_chain.wait(KL_PROBE)
-  return smoke_chain.root / "kl.json"
+  return smoke_chain.root / KL_PROBE_JSON

@@ -34,10 +34,18 @@ class FreshResetWrapper(Wrapper):
     state = state.replace(done=jp.zeros_like(state.done), info={**state.info, "steps": steps})
     state = self.env.step(state, action)
     keys = jax.vmap(jax.random.split)(state.info["rng"])
-    fresh = jax.vmap(self.env.unwrapped.reset_with_progress)(keys[:, 0], state.info["progress"])
+    state = state.replace(info={**state.info, "rng": keys[:, 1]})
     done = state.done > 0
+    # A batch's episodes end together (truncation) or rarely (instability), so the fresh
+    # draw and the batch-wide select run only on the steps where some env finished.
+    return jax.lax.cond(jp.any(done), lambda s: self._reset_finished(s, done, keys[:, 0]),
+                        lambda s: s, state)
+
+  def _reset_finished(self, state: State, done: jax.Array, keys: jax.Array) -> State:
+    """The state with each finished env replaced by a fresh episode at its progress."""
+    fresh = jax.vmap(self.env.unwrapped.reset_with_progress)(keys, state.info["progress"])
     inner = {k: v for k, v in state.info.items() if k not in _EPISODE_KEYS}
-    info = {**state.info, **_select(done, fresh.info, {**inner, "rng": keys[:, 1]})}
+    info = {**state.info, **_select(done, fresh.info, inner)}
     return state.replace(
         pipeline_state=_select(done, fresh.pipeline_state, state.pipeline_state),
         obs=_select(done, fresh.obs, state.obs),

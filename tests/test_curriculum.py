@@ -38,13 +38,22 @@ def test_draw_scales_velocities_by_level():
   np.testing.assert_allclose(d.com, cfg.initial.com_offset)
 
 
-def test_auto_reset_draws_fresh_states_and_carries_progress():
-  """Episodes of 3 steps in 4 slots: each new episode differs, the level keeps rising."""
-  episode, n_envs = 3, 4
+EPISODE, N_ENVS = 3, 4
+
+
+@pytest.fixture(scope="module")
+def auto_reset():
+  """The env and its jitted training wrapper: episodes of 3 steps in 4 slots."""
   env = DetumbleEnv(schedule_config(total_steps_per_env=20))
-  wrapped = wrap_for_training(env, episode_length=episode)
-  reset, step = jax.jit(wrapped.reset), jax.jit(wrapped.step)
-  state = reset(jax.random.split(jax.random.PRNGKey(0), n_envs))
+  wrapped = wrap_for_training(env, episode_length=EPISODE)
+  state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), N_ENVS))
+  return env, state, jax.jit(wrapped.step)
+
+
+def test_auto_reset_draws_fresh_states_and_carries_progress(auto_reset):
+  """Each new episode of a slot differs from its last, and the level keeps rising."""
+  episode, n_envs = EPISODE, N_ENVS
+  env, state, step = auto_reset
   firsts, levels = [], []
   for t in range(4 * episode):
     state = step(state, jp.zeros((n_envs, 20)))
@@ -58,3 +67,26 @@ def test_auto_reset_draws_fresh_states_and_carries_progress():
   # the fresh episode's target speed is bounded by its slot's level
   v = np.abs(firsts[-1][:, :3]).max(axis=1)
   assert np.all(v > 0)
+
+
+
+def test_auto_reset_replaces_only_the_finished_envs(auto_reset):
+  """Slots out of phase: the finished ones restart at the keyframe, the others step on."""
+  env, state, step = auto_reset
+  action = jp.full((N_ENVS, env.action_size), 0.3, jp.float32)  # strong: the step compiled above serves
+  def after_steps(steps):
+    return state.replace(info={**state.info, "steps": jp.asarray(steps, state.info["steps"].dtype)})
+  mixed = step(after_steps([0, EPISODE - 1, 0, EPISODE - 1]), action)  # slots 1, 3 end now
+  none = step(after_steps([0, 0, 0, 0]), action)
+  np.testing.assert_array_equal(np.asarray(mixed.done), [0, 1, 0, 1])
+  np.testing.assert_array_equal(np.asarray(none.done), 0)
+  for a, b in ((mixed.pipeline_state.qvel, none.pipeline_state.qvel), (mixed.obs, none.obs),
+               (mixed.info["rng"], none.info["rng"])):
+    np.testing.assert_array_equal(np.asarray(a)[::2], np.asarray(b)[::2])
+  qpos, qvel = np.asarray(mixed.pipeline_state.qpos), np.asarray(mixed.pipeline_state.qvel)
+  key, arm = env._key_qpos.astype(qpos.dtype), np.asarray(env.index.arm_qpos)
+  np.testing.assert_array_equal(qpos[1::2], np.broadcast_to(key, qpos[1::2].shape))
+  assert not np.any(qpos[::2][:, arm] == key[arm]), "a running slot was reset"
+  assert np.all(np.abs(qvel[1::2][:, env.index.target_qvel]).max(axis=1) > 0)
+  np.testing.assert_array_equal(np.asarray(mixed.info["t"]), [1, 0, 1, 0])
+  np.testing.assert_array_equal(np.asarray(mixed.info["progress"]), 1)

@@ -69,7 +69,6 @@ def test_auto_reset_draws_fresh_states_and_carries_progress(auto_reset):
   assert np.all(v > 0)
 
 
-
 def test_auto_reset_replaces_only_the_finished_envs(auto_reset):
   """Slots out of phase: the finished ones restart at the keyframe, the others step on."""
   env, state, step = auto_reset
@@ -84,7 +83,8 @@ def test_auto_reset_replaces_only_the_finished_envs(auto_reset):
                (mixed.info["rng"], none.info["rng"])):
     np.testing.assert_array_equal(np.asarray(a)[::2], np.asarray(b)[::2])
   qpos, qvel = np.asarray(mixed.pipeline_state.qpos), np.asarray(mixed.pipeline_state.qvel)
-  key, arm = env._key_qpos.astype(qpos.dtype), np.asarray(env.index.arm_qpos)
+  key = env.mj_model.key_qpos[env.index.keyframe].astype(qpos.dtype)  # the capture keyframe
+  arm = np.asarray(env.index.arm_qpos)
   np.testing.assert_array_equal(qpos[1::2], np.broadcast_to(key, qpos[1::2].shape))
   assert not np.any(qpos[::2][:, arm] == key[arm]), "a running slot was reset"
   assert np.all(np.abs(qvel[1::2][:, env.index.target_qvel]).max(axis=1) > 0)

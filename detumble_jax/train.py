@@ -242,6 +242,18 @@ def progress_line(row, total, done_before):
           f"level {row['curriculum_level']:.2f}")
 
 
+def eval_env_config(cfg):
+  """The evaluations' env config: the full distribution, the same at every resume point.
+
+  The curriculum's start would be a constant of the evaluator's program (via reset's
+  progress), so a resumed run would miss the compile cache and compile it again.
+  """
+  c = cfg.env.copy_and_resolve_references()
+  c.curriculum.fixed_level = 1.0
+  c.curriculum.start_steps_per_env = 0
+  return c
+
+
 def run(args) -> pathlib.Path:
   """Builds the config, trains with Brax PPO and returns the run directory."""
   from detumble_jax import checkpoints, experiment  # pylint: disable=import-outside-toplevel
@@ -283,11 +295,9 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet):
   from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
 
   p = cfg.ppo
-  eval_cfg = cfg.env.copy_and_resolve_references()
-  eval_cfg.curriculum.fixed_level = 1.0  # evaluations use the full distribution
   interval = p.num_timesteps / max(p.num_evals - 1, 1)
   num_evals = max(2, math.ceil(remaining / interval) + 1)
-  recorder = Recorder(cfg, run_dir, done_before, quiet, DetumbleEnv(eval_cfg))
+  recorder = Recorder(cfg, run_dir, done_before, quiet, DetumbleEnv(eval_env_config(cfg)))
   with compat.compile_once(), contextlib.closing(recorder):  # the training epoch compiles once
     ppo.train(
         run_evals=False, num_timesteps=remaining, num_evals=num_evals,

@@ -17,5 +17,4 @@ def config() -> config_dict.ConfigDict:
       num_envs=8, unroll_length=4, batch_size=4,
       num_minibatches=2, num_updates_per_batch=1,
       num_evals=3, num_eval_envs=4))
-  c.run.log_training_metrics = True  # so that the tests cover the training-episode rows
   return c

@@ -3,30 +3,43 @@
 import os
 import pathlib
 import pickle
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite is compile-bound (tiny batches, MJX programs): XLA:CPU's backend optimisations
 # cost a third of each compile and buy little at these sizes.
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# and the flags that train.main adds before its backend starts: XLA reads them once, into
+# every compile's options, so without them here the tests that train in this process would
+# never find the programs that the background trainings compiled (other cache keys).
+from detumble_jax import train as _train  # pylint: disable=wrong-import-position
+_train.set_gpu_xla_flags()
 
 import pytest  # pylint: disable=wrong-import-position
 
 
 CACHE_MIN_COMPILE_S = 0.5
 ROOT = pathlib.Path(__file__).parents[1]
+# A persistent compile cache private to this test session (CPU programs compile slowly),
+# set before anything compiles: JAX decides once, at its first compile, whether a cache is
+# in use, and test collection compiles (a fixture would come too late).
+XLA_CACHE = pathlib.Path(tempfile.mkdtemp(prefix="detumble-jax-xla-"))
+os.environ["JAX_COMPILATION_CACHE_DIR"] = str(XLA_CACHE)
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(CACHE_MIN_COMPILE_S)
+if "jax" in sys.modules:  # imported by a plugin before this file: its config is read already
+  sys.modules["jax"].config.update("jax_compilation_cache_dir", str(XLA_CACHE))
+  sys.modules["jax"].config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
 
 
 @pytest.fixture(scope="session", autouse=True)
-def xla_cache(tmp_path_factory) -> pathlib.Path:
-  """A persistent compile cache private to this test session (CPU programs compile slowly)."""
-  import jax  # pylint: disable=import-outside-toplevel
-  path = tmp_path_factory.mktemp("xla")
-  jax.config.update("jax_compilation_cache_dir", str(path))
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
-  yield path
+def xla_cache() -> pathlib.Path:
+  """This session's compile cache, shared with the background chains; removed at the end."""
+  yield XLA_CACHE
+  shutil.rmtree(XLA_CACHE, ignore_errors=True)
 
 
 class Chain:
@@ -130,9 +143,8 @@ def smoke_chain(request, tmp_path_factory, xla_cache):
                "--variant", *KL_PROBE_VARIANTS, "--out", str(root / KL_PROBE_JSON)]]
   if not selected(request, "kl_probe_run"):
     commands = commands[:KL_PROBE]
-  chain = Chain(root, commands, dict(
-      os.environ, JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=str(xla_cache),
-      JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=str(CACHE_MIN_COMPILE_S)))
+  assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(xla_cache)  # the chain inherits it
+  chain = Chain(root, commands, dict(os.environ, JAX_PLATFORMS="cpu"))
   yield chain
   chain.kill()
 

@@ -43,8 +43,24 @@ def test_smoke_run_writes_everything(smoke_run):
   for key in ("eval/episode_reward", "eval/episode_reward/wide", "eval/episode_final/v_deb",
               "curriculum_level"):
     assert key in evals[-1], key
-  trained = [r for r in rows(smoke_run) if r["source"] == "train"]  # run.log_training_metrics
-  assert any("episode/sum_reward" in r and "episode/reward/fine" in r for r in trained)
+  assert all(r["source"] == "eval" for r in rows(smoke_run))  # run.log_training_metrics off
+
+
+def test_brax_training_episode_log_becomes_train_rows(tmp_path):
+  """With run.log_training_metrics, Brax's episode logger hands its means to Recorder.progress."""
+  from brax.training import logger  # pylint: disable=import-outside-toplevel
+  from detumble_jax.env import METRIC_KEYS  # pylint: disable=import-outside-toplevel
+  cfg = experiment.load("smoke")
+  train.schedule(cfg, 0)
+  recorder = train.Recorder(cfg, tmp_path, 0, True, None)
+  log = logger.EpisodeMetricsLogger(steps_between_logging=1, progress_fn=recorder.progress)
+  n = 4  # finished episodes, with the keys of Brax's EpisodeWrapper and of the env
+  episode = {k: np.arange(n, dtype=np.float32) for k in ("sum_reward", "length", *METRIC_KEYS)}
+  log.update_episode_metrics(episode, np.ones(n), {})
+  recorder.close()
+  (row,) = rows(tmp_path)
+  assert row["source"] == "train" and row["env_steps"] == n
+  assert row["episode/sum_reward"] == row["episode/reward/fine"] == pytest.approx(1.5)
 
 
 def test_best_checkpoint_is_the_best_evaluated_one(smoke_run):
@@ -84,6 +100,17 @@ def test_resume_after_first_checkpoint_matches_straight_run(smoke_run, tmp_path)
   _, _, resumed = checkpoints.latest(killed)
   assert resumed["env_steps"] == straight["env_steps"]
   assert resumed["curriculum_level"] == straight["curriculum_level"]
+
+
+def test_evaluator_config_is_the_same_at_every_resume_point():
+  """So that a resumed run finds the evaluator's program in the compile cache."""
+  cfg = experiment.load("smoke")
+  train.schedule(cfg, 0)
+  first = train.eval_env_config(cfg).to_dict()
+  train.schedule(cfg, cfg.ppo.num_timesteps // 2)
+  assert cfg.env.curriculum.start_steps_per_env > 0  # the training env's start moves
+  assert train.eval_env_config(cfg).to_dict() == first
+  assert first["curriculum"]["fixed_level"] == 1.0  # the full distribution
 
 
 def test_resume_of_a_finished_run_does_nothing(smoke_run, capsys):

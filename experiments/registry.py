@@ -4,9 +4,10 @@ Each config holds `name`, `env` (detumble_jax.config.default_config() with chang
 `network`, `ppo` (brax ppo.train's arguments) and `run` (checkpointing and logging).
 """
 
-from experiments import paper, paper_rsl, signal, smoke
+from experiments import flight, paper, paper_rsl, signal, smoke
 
 REGISTRY = {
+    "flight": flight.config,
     "paper": paper.config,
     "paper_rsl": paper_rsl.config,
     "signal": signal.config,

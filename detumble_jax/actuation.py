@@ -1,7 +1,7 @@
 """Actuators as flown: on/off thrusters, their errors, a command delay (array functions).
 
-Pure functions of numpy or jax.numpy arrays, shared by the MJX env and the C MuJoCo
-replayer. The chain from the env's filtered unit wrench (control.filter_wrench) to the
+Pure functions of numpy or jax.numpy arrays, of one episode or a block of episodes (leading
+axes), shared by the MJX env and the C MuJoCo replayer. The chain from the env's filtered unit wrench (control.filter_wrench) to the
 wrench on the base, per policy step of dt seconds:
   1. thrusters: pulse-width modulation. Each axis's valve is open for |u| dt, rounded to
      a multiple of the minimum on-time t_min (the minimum impulse bit is f_max t_min); the
@@ -16,7 +16,7 @@ Per episode it takes N_EPISODE_NORMALS standard normals (layout EPISODE_*).
 import math
 from typing import NamedTuple
 
-from detumble_jax.arrays import quat_to_mat, xp_of
+from detumble_jax.arrays import matvec, quat_to_mat, xp_of
 
 N_EPISODE_NORMALS = 9
 EPISODE_SCALE = slice(0, 3)  # thrust magnitude error per axis
@@ -39,20 +39,20 @@ def active(cfg) -> bool:
 
 
 def rotation_matrix(rotvec):
-  """The rotation (3, 3) by |rotvec| rad about rotvec's direction (exact, orthonormal)."""
+  """The rotation (..., 3, 3) by |rotvec| rad about rotvec's direction (exact, orthonormal)."""
   xp = xp_of(rotvec)
-  angle = xp.sqrt(xp.sum(rotvec * rotvec))
+  angle = xp.sqrt(xp.sum(rotvec * rotvec, axis=-1))[..., None]
   # sin(angle / 2) / angle, finite at 0: numpy's and jax's sinc(x) = sin(pi x) / (pi x)
   half_sinc = 0.5 * xp.sinc(angle / (2.0 * math.pi))
-  return quat_to_mat(xp.concatenate([xp.reshape(xp.cos(0.5 * angle), (1,)), half_sinc * rotvec]))
+  return quat_to_mat(xp.concatenate([xp.cos(0.5 * angle), half_sinc * rotvec], axis=-1))
 
 
 def actuator_draw(unit, cfg) -> ActuatorDraw:
   """The episode's errors from N_EPISODE_NORMALS standard normals."""
   a = cfg.actuation
-  return ActuatorDraw(1.0 + a.thruster_scale_sigma * unit[EPISODE_SCALE],
-                      rotation_matrix(a.misalignment_sigma * unit[EPISODE_FORCE_TILT]),
-                      rotation_matrix(a.misalignment_sigma * unit[EPISODE_TORQUE_TILT]))
+  return ActuatorDraw(1.0 + a.thruster_scale_sigma * unit[..., EPISODE_SCALE],
+                      rotation_matrix(a.misalignment_sigma * unit[..., EPISODE_FORCE_TILT]),
+                      rotation_matrix(a.misalignment_sigma * unit[..., EPISODE_TORQUE_TILT]))
 
 
 def pwm_on_fraction(u, dt, min_on_time):
@@ -73,8 +73,8 @@ def modulated(unit_wrench, cfg):
   if a.thruster_min_on_time <= 0:
     return unit_wrench
   dt = cfg.timing.physics_dt * cfg.timing.substeps
-  return xp.concatenate([pwm_on_fraction(unit_wrench[0:3], dt, a.thruster_min_on_time),
-                         unit_wrench[3:6]])
+  return xp.concatenate([pwm_on_fraction(unit_wrench[..., 0:3], dt, a.thruster_min_on_time),
+                         unit_wrench[..., 3:6]], axis=-1)
 
 
 def delivered_wrench(unit_wrench, draw: ActuatorDraw, cfg):
@@ -82,6 +82,7 @@ def delivered_wrench(unit_wrench, draw: ActuatorDraw, cfg):
   xp = xp_of(unit_wrench, *draw)
   p = cfg.platform
   eff = xp.asarray(p.wrench_efficiency)
-  force = draw.thrust_scale * eff[0:3] * p.f_max * unit_wrench[0:3]
-  torque = eff[3:6] * p.tau_max * unit_wrench[3:6]
-  return xp.concatenate([draw.force_rotation @ force, draw.torque_rotation @ torque])
+  force = draw.thrust_scale * eff[0:3] * p.f_max * unit_wrench[..., 0:3]
+  torque = eff[3:6] * p.tau_max * unit_wrench[..., 3:6]
+  return xp.concatenate([matvec(draw.force_rotation, force),
+                         matvec(draw.torque_rotation, torque)], axis=-1)

@@ -1,4 +1,8 @@
-"""Array-namespace dispatch and the rigid-body math shared by MJX and C MuJoCo."""
+"""Array-namespace dispatch and the rigid-body math shared by MJX and C MuJoCo.
+
+Every function takes one episode's arrays or a block of them: vectors and matrices are the
+last one or two axes, any axes before them are episodes (numpy or jax.numpy).
+"""
 
 import numpy as np
 
@@ -13,28 +17,38 @@ def xp_of(*arrays):
 
 
 def quat_to_mat(q):
-  """Rotation matrix (body to world) of a unit quaternion w x y z."""
+  """Rotation matrix (..., 3, 3) (body to world) of unit quaternions (..., 4), w x y z."""
   xp = xp_of(q)
-  w, x, y, z = q[0], q[1], q[2], q[3]
-  if xp is np:  # one array from Python floats: 3x faster than stacking in the replay loop
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-  return xp.stack([
-      xp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
-      xp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
-      xp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
-  ])
+  w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+  rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+          [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+          [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+  if xp is np:  # one array from the nine entries: 3x faster than stacking in the replay loop
+    m = np.array(rows)
+    return m if m.ndim == 2 else np.moveaxis(m, (0, 1), (-2, -1))
+  return xp.stack([xp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
 def cross(a, b):
-  """a x b of two 3-vectors (np.cross is slow on single vectors)."""
+  """a x b of 3-vectors (..., 3) (np.cross is slow on single vectors)."""
   xp = xp_of(a, b)
   if xp is np:
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]])
+    c = [a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+         a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]]
+    return np.array(c) if np.ndim(c[0]) == 0 else np.stack(c, axis=-1)
   return xp.cross(a, b)
+
+
+def matvec(m, v):
+  """m v of matrices (..., n, k) and vectors (..., k), broadcast over the leading axes."""
+  if m.ndim == 2 and v.ndim == 1:
+    return m @ v
+  return (m @ v[..., None])[..., 0]
+
+
+def transpose(m):
+  """The transposes of matrices (..., n, k)."""
+  return xp_of(m).swapaxes(m, -1, -2)
 
 
 def free_body_velocity(qvel6, quat, com_local):
@@ -44,8 +58,8 @@ def free_body_velocity(qvel6, quat, com_local):
   angular velocity in the body frame; com_local is the CoM in the body frame (m).
   """
   rot = quat_to_mat(quat)
-  w_world = rot @ qvel6[3:6]
-  v_com = qvel6[0:3] + cross(w_world, rot @ com_local)
+  w_world = matvec(rot, qvel6[..., 3:6])
+  v_com = qvel6[..., 0:3] + cross(w_world, matvec(rot, com_local))
   return v_com, w_world
 
 
@@ -53,5 +67,5 @@ def free_joint_qvel(v_com, w_world, quat, com_local):
   """Free-joint qvel (origin velocity, body-frame rate) giving a CoM velocity and rate."""
   xp = xp_of(v_com, w_world, quat, com_local)
   rot = quat_to_mat(quat)
-  v_origin = v_com - cross(w_world, rot @ com_local)
-  return xp.concatenate([v_origin, rot.T @ w_world])
+  v_origin = v_com - cross(w_world, matvec(rot, com_local))
+  return xp.concatenate([v_origin, matvec(transpose(rot), w_world)], axis=-1)

@@ -35,6 +35,10 @@ noise asks for the same dead zone. The arms' posture term is a servo spring of k
 With cfg's sensors or actuators as flown (sensing.py, actuation.py), FlightBaseline and
 make_flight_baseline_jax apply the same law to a Kalman filter's estimate of h, with the
 thrust shaped for the on/off thrusters (below, "sensors and actuators as flown").
+
+The array functions take one observation or a block of them (leading axes before the
+vectors' and matrices'), the filter state with the same leading axes; filter_init makes
+one episode's.
 """
 
 from typing import NamedTuple
@@ -42,7 +46,7 @@ from typing import NamedTuple
 import numpy as np
 
 from detumble_jax import actuation, control, model as model_lib, sensing
-from detumble_jax.arrays import xp_of
+from detumble_jax.arrays import matvec, transpose, xp_of
 from detumble_jax.momentum import (base_frame_inertia, base_frame_momentum_map, combined_com,
                                    keyframe_data, skew)
 from detumble_jax.observe import decode_rates
@@ -95,7 +99,7 @@ def baseline_params(cfg, mj_model, **gains) -> BaselineParams:
 def saturate(x, limit):
   """x scaled down, direction kept, until no component exceeds limit."""
   xp = xp_of(x)
-  return x / xp.maximum(1.0, xp.max(xp.abs(x)) / limit)
+  return x / xp.maximum(1.0, xp.max(xp.abs(x), axis=-1, keepdims=True) / limit)
 
 
 def dead_zone(x, width):
@@ -107,10 +111,10 @@ def dead_zone(x, width):
 def momentum_estimate(obs, p: BaselineParams):
   """Base-frame P (N s) and L about the combined CoM (N m s) from the decoded observation."""
   xp = xp_of(obs, *p)
-  qdot = p.joint_rates * dead_zone(obs[32:46], p.rate_deadband)
-  rates = xp.concatenate([obs[6:12], qdot])
-  h = xp.asarray(p.momentum_map) @ rates
-  return h[:3], h[3:]
+  qdot = p.joint_rates * dead_zone(obs[..., 32:46], p.rate_deadband)
+  rates = xp.concatenate([obs[..., 6:12], qdot], axis=-1)
+  h = matvec(xp.asarray(p.momentum_map), rates)
+  return h[..., :3], h[..., 3:]
 
 
 def wrench_command(momentum, angular_momentum, p: BaselineParams):
@@ -119,7 +123,7 @@ def wrench_command(momentum, angular_momentum, p: BaselineParams):
   f = saturate(-p.k_v * momentum, p.f_max)
   # the thrust acts at the base CoM, -r_c from the combined CoM: cancel its moment
   tau = saturate(-p.k_w * angular_momentum + xp.cross(xp.asarray(p.r_c), f), p.tau_max)
-  return xp.concatenate([f / p.f_max, tau / p.tau_max])
+  return xp.concatenate([f / p.f_max, tau / p.tau_max], axis=-1)
 
 
 def posture_command(q, qdot, p: BaselineParams):
@@ -133,8 +137,8 @@ def baseline_action(obs, p: BaselineParams):
   """The 20-float action in [-1, 1] from the 66-float observation, rates decoded (SI)."""
   xp = xp_of(obs, *p)
   momentum, angular = momentum_estimate(obs, p)
-  action = xp.concatenate([posture_command(obs[18:32], obs[32:46], p),
-                           wrench_command(momentum, angular, p)])
+  action = xp.concatenate([posture_command(obs[..., 18:32], obs[..., 32:46], p),
+                           wrench_command(momentum, angular, p)], axis=-1)
   return xp.clip(action, -1.0, 1.0)
 
 
@@ -150,7 +154,8 @@ def flight_active(cfg) -> bool:
 
 
 def make_baseline(cfg, mj_model, **gains):
-  """A numpy obs (66,) -> action (20,) callable (the replayer's policy).
+  """A numpy obs (66,) -> action (20,) callable (the replayer's policy), which also maps a
+  block (B, 66) -> (B, 20) (its `batched` attribute says so to episodes.block_policy).
 
   With cfg's sensors or actuators as flown it is a FlightBaseline, whose reset() the
   replayer calls before each episode.
@@ -158,7 +163,11 @@ def make_baseline(cfg, mj_model, **gains):
   if flight_active(cfg):
     return FlightBaseline(cfg, mj_model, **gains)
   p = baseline_params(cfg, mj_model, **gains)
-  return lambda obs: baseline_action(decode_rates(np.asarray(obs, np.float64), cfg), p)
+
+  def act(obs):
+    return baseline_action(decode_rates(np.asarray(obs, np.float64), cfg), p)
+  act.batched = True
+  return act
 
 
 def make_baseline_jax(cfg, mj_model, **gains):
@@ -262,37 +271,47 @@ def filter_init(fp: FilterParams, cfg) -> FilterState:
 def tilt_cov(v, tilt_var):
   """(3, 3) covariance of dtheta x v for a rotation vector dtheta ~ N(0, tilt_var I)."""
   xp = xp_of(v, tilt_var)
-  return tilt_var * (xp.sum(v * v) * xp.eye(3) - xp.outer(v, v))
+  outer = v[..., :, None] * v[..., None, :]
+  return tilt_var * (xp.sum(v * v, axis=-1)[..., None, None] * xp.eye(3) - outer)
 
 
 def actuator_noise(applied, p: BaselineParams, fp: FilterParams):
   """(6, 6) covariance of the impulse error of one step of the unit wrench `applied`: the
   episode's unknown thrust magnitude and force and torque misalignments."""
   xp = xp_of(applied, *fp)
-  f = applied[0:3] * (p.f_max * fp.dt)  # N s
-  t = applied[3:6] * (p.tau_max * fp.dt)  # N m s
-  cov_f = fp.thrust_error_var * xp.diag(f * f) + tilt_cov(f, fp.tilt_var)
+  f = applied[..., 0:3] * (p.f_max * fp.dt)  # N s
+  t = applied[..., 3:6] * (p.tau_max * fp.dt)  # N m s
+  cov_f = fp.thrust_error_var * diagonal_matrix(f * f) + tilt_cov(f, fp.tilt_var)
   arm = -xp.asarray(skew_of(p.r_c))  # the force error's moment about the combined CoM
   return xp.concatenate([
-      xp.concatenate([cov_f, cov_f @ arm.T], axis=1),
-      xp.concatenate([arm @ cov_f, arm @ cov_f @ arm.T + tilt_cov(t, fp.tilt_var)], axis=1)])
+      xp.concatenate([cov_f, cov_f @ arm.T], axis=-1),
+      xp.concatenate([arm @ cov_f, arm @ cov_f @ arm.T + tilt_cov(t, fp.tilt_var)], axis=-1)],
+      axis=-2)
+
+
+def diagonal_matrix(d):
+  """The diagonal matrices (..., n, n) of vectors d (..., n)."""
+  xp = xp_of(d)
+  eye = xp.eye(d.shape[-1], dtype=bool)
+  return xp.where(eye, d[..., :, None], xp.zeros((), d.dtype))
 
 
 def skew_of(r):
   """[r]x of a numpy or jax 3-vector."""
   xp = xp_of(r)
-  z = xp.zeros(())
-  return xp.stack([xp.stack([z, -r[2], r[1]]), xp.stack([r[2], z, -r[0]]),
-                   xp.stack([-r[1], r[0], z])])
+  x, y, z = r[..., 0], r[..., 1], r[..., 2]
+  o = xp.zeros_like(x)
+  return xp.stack([xp.stack([o, -z, y], axis=-1), xp.stack([z, o, -x], axis=-1),
+                   xp.stack([-y, x, o], axis=-1)], axis=-2)
 
 
 def rotation_transition(w, dt):
   """(6, 6) F = I - dt blockdiag([w]x, [w]x): base-frame momenta over dt at base rate w."""
   xp = xp_of(w)
   turn = xp.eye(3) - dt * skew_of(w)
-  zero = xp.zeros((3, 3))
-  return xp.concatenate([xp.concatenate([turn, zero], axis=1),
-                         xp.concatenate([zero, turn], axis=1)])
+  zero = xp.zeros_like(turn)
+  return xp.concatenate([xp.concatenate([turn, zero], axis=-1),
+                         xp.concatenate([zero, turn], axis=-1)], axis=-2)
 
 
 def filter_update(state: FilterState, z, w, p: BaselineParams, fp: FilterParams):
@@ -300,19 +319,21 @@ def filter_update(state: FilterState, z, w, p: BaselineParams, fp: FilterParams)
   and the base rate w (rad/s), then corrected by the measured momentum z (Joseph form)."""
   xp = xp_of(state.momentum, z, w, *fp)
   f = rotation_transition(w, fp.dt)
-  h = f @ state.momentum + xp.asarray(fp.input_map) @ state.applied
-  cov = (f @ state.covariance @ f.T + actuator_noise(state.applied, p, fp)
+  h = matvec(f, state.momentum) + matvec(xp.asarray(fp.input_map), state.applied)
+  cov = (f @ state.covariance @ transpose(f) + actuator_noise(state.applied, p, fp)
          + xp.asarray(fp.floor_cov))
   r = xp.asarray(fp.meas_cov)
-  gain = xp.linalg.solve(cov + r, cov).T  # cov (cov + R)^-1, both symmetric
+  gain = transpose(xp.linalg.solve(cov + r, cov))  # cov (cov + R)^-1, both symmetric
   keep = xp.eye(6) - gain
-  return h + gain @ (z - h), keep @ cov @ keep.T + gain @ r @ gain.T
+  return (h + matvec(gain, z - h),
+          keep @ cov @ transpose(keep) + gain @ r @ transpose(gain))
 
 
 def measured_momentum(obs, p: BaselineParams):
   """z = A x (N s, N m s) of the decoded observation's rates, joint rates without dead zone."""
   xp = xp_of(obs, *p)
-  return xp.asarray(p.momentum_map) @ xp.concatenate([obs[6:12], obs[32:46]])
+  return matvec(xp.asarray(p.momentum_map),
+                xp.concatenate([obs[..., 6:12], obs[..., 32:46]], axis=-1))
 
 
 def pulse_floor(unit_force, momentum, threshold, quantum):
@@ -328,7 +349,7 @@ def pulse_threshold(covariance, impulse_bit):
   """(3,) N s: the linear momentum a minimum pulse is fired against, half an impulse bit
   (what one pulse corrects) or PULSE_CONFIDENCE times the estimate's 1-sigma if larger."""
   xp = xp_of(covariance)
-  sigma = xp.sqrt(xp.maximum(xp.diagonal(covariance)[0:3], 0.0))
+  sigma = xp.sqrt(xp.maximum(xp.diagonal(covariance, axis1=-2, axis2=-1)[..., 0:3], 0.0))
   return xp.maximum(0.5 * impulse_bit, PULSE_CONFIDENCE * sigma)
 
 
@@ -344,26 +365,27 @@ def flight_wrench(momentum, covariance, state: FilterState, p: BaselineParams, f
   will be once the impulses already in the delay line have acted; with modulated thrusters it
   sets the thrust that the wrench filter then reaches."""
   xp = xp_of(momentum, *fp)
-  pending = momentum + xp.asarray(fp.input_map) @ xp.sum(state.delay, axis=0)
-  wrench = wrench_command(pending[:3], pending[3:], p)
+  pending = momentum + matvec(xp.asarray(fp.input_map), xp.sum(state.delay, axis=-2))
+  wrench = wrench_command(pending[..., :3], pending[..., 3:], p)
   t_min = cfg.actuation.thruster_min_on_time
   if t_min <= 0:
     return wrench
   quantum = t_min / fp.dt
   threshold = pulse_threshold(covariance, p.f_max * t_min)
-  thrust = pulse_floor(wrench[0:3], pending[0:3], threshold, quantum)
-  return xp.concatenate([invert_filter(thrust, state.unit_wrench[0:3], cfg.action.kappa),
-                         wrench[3:6]])
+  thrust = pulse_floor(wrench[..., 0:3], pending[..., 0:3], threshold, quantum)
+  return xp.concatenate([invert_filter(thrust, state.unit_wrench[..., 0:3], cfg.action.kappa),
+                         wrench[..., 3:6]], axis=-1)
 
 
 def flight_baseline_step(obs, state: FilterState, p: BaselineParams, fp: FilterParams, cfg):
   """(action (20,), next FilterState) from the decoded observation (SI rates)."""
   xp = xp_of(obs, *p)
-  momentum, cov = filter_update(state, measured_momentum(obs, p), obs[9:12], p, fp)
-  action = xp.clip(xp.concatenate([posture_command(obs[18:32], obs[32:46], p),
-                                   flight_wrench(momentum, cov, state, p, fp, cfg)]), -1.0, 1.0)
+  momentum, cov = filter_update(state, measured_momentum(obs, p), obs[..., 9:12], p, fp)
+  action = xp.clip(xp.concatenate([posture_command(obs[..., 18:32], obs[..., 32:46], p),
+                                   flight_wrench(momentum, cov, state, p, fp, cfg)], axis=-1),
+                   -1.0, 1.0)
   # the env's actuator chain on this action: what acts over the coming step
-  unit_wrench = control.filter_wrench(action[control.N_JOINTS:], state.unit_wrench,
+  unit_wrench = control.filter_wrench(action[..., control.N_JOINTS:], state.unit_wrench,
                                       cfg.action.kappa)
   applied, delay = sensing.delay_line(state.delay, actuation.modulated(unit_wrench, cfg))
   return action, FilterState(momentum, cov, unit_wrench, delay, applied)

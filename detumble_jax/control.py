@@ -1,7 +1,8 @@
 """Action -> arm joint targets and the filtered, clipped base wrench (array functions).
 
 actuator_controls is Table I's exact actuator; flight_actuator_controls adds actuation.py's
-thrusters as flown (pulse-width modulation, delay, per-episode errors).
+thrusters as flown (pulse-width modulation, delay, per-episode errors). Every function takes
+one episode's arrays or a block of episodes (leading axes).
 """
 
 from detumble_jax import actuation
@@ -17,7 +18,7 @@ def split_action(action):
   wrench command): no non-finite value reaches the physics."""
   xp = xp_of(action)
   a = xp.clip(xp.where(xp.isnan(action), 0.0, action), -1.0, 1.0)
-  return a[:N_JOINTS], a[N_JOINTS:]
+  return a[..., :N_JOINTS], a[..., N_JOINTS:]
 
 
 def joint_targets(q, dq_unit, dq_max):
@@ -51,7 +52,7 @@ def actuator_controls(q, action, previous_unit_wrench, cfg):
   ctrl = xp.concatenate([
       joint_targets(q, dq_unit, cfg.action.dq_max),
       delivered * xp.asarray(cfg.platform.wrench_efficiency),
-  ])
+  ], axis=-1)
   return ctrl, unit_wrench
 
 
@@ -60,7 +61,7 @@ def flight_actuator_controls(q, action, previous_unit_wrench, wrench_delay, draw
 
   The unit wrench is the first-order filter's new state (as actuator_controls returns it);
   the applied one is the modulated unit wrench acting over this step, pushed into the
-  delay line (wrench_delay, (cfg.actuation.wrench_delay_steps, 6)) that many steps ago;
+  delay line (wrench_delay, (..., cfg.actuation.wrench_delay_steps, 6)) that many steps ago;
   draw is the episode's actuation.ActuatorDraw.
   """
   xp = xp_of(q, action, previous_unit_wrench)
@@ -68,5 +69,5 @@ def flight_actuator_controls(q, action, previous_unit_wrench, wrench_delay, draw
   unit_wrench = filter_wrench(command, previous_unit_wrench, cfg.action.kappa)
   applied, wrench_delay = delay_line(wrench_delay, actuation.modulated(unit_wrench, cfg))
   ctrl = xp.concatenate([joint_targets(q, dq_unit, cfg.action.dq_max),
-                         actuation.delivered_wrench(applied, draw, cfg)])
+                         actuation.delivered_wrench(applied, draw, cfg)], axis=-1)
   return ctrl, unit_wrench, applied, wrench_delay

@@ -16,11 +16,13 @@ With cfg.sensing off (the default) the base rates and joints are exact (observat
 it on they are sensing.py's measurements (measured_observation), same order and frames.
 The rate entries [0:18] (and qdot [32:46] if encode_qdot) are encoded by cfg.observation
 (asinh(x / scale) by default, see config.py); decode_rates gives back the SI values.
+Every function takes one episode's arrays or a block of episodes (leading axes before the
+vectors', as in arrays.py).
 """
 
 from typing import NamedTuple
 
-from detumble_jax.arrays import free_body_velocity, quat_to_mat, xp_of
+from detumble_jax.arrays import free_body_velocity, matvec, quat_to_mat, transpose, xp_of
 
 OBS_SIZE = 66
 N_RATES = 18  # obs[0:18]: the base and target velocities and accelerations
@@ -39,36 +41,37 @@ class Kinematics(NamedTuple):
 
 def read_kinematics(qpos, qvel, idx, base_com, target_com):
   """Kinematics from generalized coordinates; *_com are CoM positions in body frames (m)."""
-  v_base, w_base = free_body_velocity(
-      qvel[idx.base_qvel], qpos[idx.base_qpos[3:7]], base_com)
+  base_quat = qpos[..., idx.base_qpos[3:7]]
+  v_base, w_base = free_body_velocity(qvel[..., idx.base_qvel], base_quat, base_com)
   v_deb, w_deb = free_body_velocity(
-      qvel[idx.target_qvel], qpos[idx.target_qpos[3:7]], target_com)
-  return Kinematics(v_base, w_base, v_deb, w_deb, qpos[idx.arm_qpos],
-                    qvel[idx.arm_qvel], quat_to_mat(qpos[idx.base_qpos[3:7]]))
+      qvel[..., idx.target_qvel], qpos[..., idx.target_qpos[3:7]], target_com)
+  return Kinematics(v_base, w_base, v_deb, w_deb, qpos[..., idx.arm_qpos],
+                    qvel[..., idx.arm_qvel], quat_to_mat(base_quat))
 
 
 def observation(kin: Kinematics, prev_base_twist, noise_unit, prev_action, cfg):
   """The 66-float observation; prev_base_twist is (v_b, w_b) world at the last step."""
   xp = xp_of(kin.v_base, prev_base_twist, noise_unit, prev_action)
-  rt = kin.rot_base.T  # world -> base frame
+  rt = transpose(kin.rot_base)  # world -> base frame
   policy_dt = cfg.timing.physics_dt * cfg.timing.substeps
-  twist = xp.concatenate([kin.v_base, kin.w_base])
+  twist = xp.concatenate([kin.v_base, kin.w_base], axis=-1)
   accel = (twist - prev_base_twist) / policy_dt
   sigma = xp.asarray([cfg.noise.v_deb] * 3 + [cfg.noise.w_deb] * 3)
-  noisy = xp.concatenate([kin.v_deb, kin.w_deb]) + sigma * noise_unit
+  noisy = xp.concatenate([kin.v_deb, kin.w_deb], axis=-1) + sigma * noise_unit
   raw = xp.concatenate([
-      rt @ noisy[0:3], rt @ noisy[3:6],
-      rt @ kin.v_base, rt @ kin.w_base,
-      rt @ accel[0:3], rt @ accel[3:6],
+      matvec(rt, noisy[..., 0:3]), matvec(rt, noisy[..., 3:6]),
+      matvec(rt, kin.v_base), matvec(rt, kin.w_base),
+      matvec(rt, accel[..., 0:3]), matvec(rt, accel[..., 3:6]),
       kin.q, kin.qdot, prev_action,
-  ])
+  ], axis=-1)
   return encode_rates(raw, cfg)
 
 
 def measured_observation(meas, prev_action, cfg):
   """The 66-float observation from a sensing.Measurement (base frame, SI units)."""
   xp = xp_of(meas.twist, prev_action)
-  raw = xp.concatenate([meas.target, meas.twist, meas.accel, meas.q, meas.qdot, prev_action])
+  raw = xp.concatenate([meas.target, meas.twist, meas.accel, meas.q, meas.qdot, prev_action],
+                       axis=-1)
   return encode_rates(raw, cfg)
 
 
@@ -118,10 +121,10 @@ def sanitize(obs):
 def implausible(qpos, qvel, kin: Kinematics, idx, term):
   """True where the physics state is non-finite or implausibly fast (term: the limits)."""
   xp = xp_of(qpos, qvel)
-  finite = xp.all(xp.isfinite(qpos)) & xp.all(xp.isfinite(qvel))
-  sq = lambda v: xp.sum(v * v)
+  finite = xp.all(xp.isfinite(qpos), axis=-1) & xp.all(xp.isfinite(qvel), axis=-1)
+  sq = lambda v: xp.sum(v * v, axis=-1)
   speed2 = xp.maximum(sq(kin.v_base), sq(kin.v_deb))
   rate2 = xp.maximum(sq(kin.w_base), sq(kin.w_deb))
   too_fast = ((speed2 > term.max_body_speed ** 2) | (rate2 > term.max_body_rate ** 2)
-              | (xp.max(xp.abs(qvel[idx.arm_qvel])) > term.max_joint_speed))
+              | (xp.max(xp.abs(qvel[..., idx.arm_qvel]), axis=-1) > term.max_joint_speed))
   return ~finite | too_fast

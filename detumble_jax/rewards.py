@@ -1,6 +1,7 @@
 """The reward of eq. (1)-(3), the safety term and the system term, one pure function per term.
 
-Every function takes numpy or jax.numpy arrays. Velocities are true (noise-free),
+Every function takes numpy or jax.numpy arrays, of one episode or of a block of episodes
+(leading axes; a term is then one value per episode). Velocities are true (noise-free),
 world frame, at the CoM: m/s and rad/s. Weights carry their sign (Table II).
 Squared norms are used for the regularisation and energy sums (Isaac Lab's
 joint_vel_l2 / joint_torques_l2 / action_rate_l2 convention, which the paper's
@@ -9,7 +10,7 @@ since in newtons the thruster term alone would outweigh the whole detumble rewar
 The system term (system_penalty) is not in the paper; config.py's default weights are 0.
 """
 
-from detumble_jax.arrays import xp_of
+from detumble_jax.arrays import matvec, transpose, xp_of
 
 # Bound on each action entry in the penalty terms (unit range): a Gaussian policy's
 # exploration beyond the env's clip to [-1, 1] is still charged, up to 3 times the range,
@@ -21,7 +22,8 @@ TERMS = ("wide", "fine", "qvel", "torque", "jitter", "arms", "thrust", "wheel", 
 
 
 def _sq(x):
-  return xp_of(x).sum(x * x)
+  """Squared norm over the last axis."""
+  return xp_of(x).sum(x * x, axis=-1)
 
 
 def detumble_wide(v_b, w_b, v_deb, w_deb, w_v, w_w, sigma_v, sigma_w):
@@ -35,7 +37,7 @@ def detumble_wide(v_b, w_b, v_deb, w_deb, w_v, w_w, sigma_v, sigma_w):
 def detumble_fine(v_b, w_b, v_deb, w_deb, w_v_fine, w_w_fine):
   """r_fine = sum_i w_v,fine sum |v_i|^0.5 + w_w,fine sum |w_i|^0.5 (per-axis roots)."""
   xp = xp_of(v_b, w_b, v_deb, w_deb)
-  root = lambda x: xp.sum(xp.sqrt(xp.abs(x)))
+  root = lambda x: xp.sum(xp.sqrt(xp.abs(x)), axis=-1)
   return w_v_fine * (root(v_b) + root(v_deb)) + w_w_fine * (root(w_b) + root(w_deb))
 
 
@@ -46,9 +48,10 @@ def system_rates(kin, rate_map):
   exact at rest, where both are zero, and a first-order estimate while the arms move.
   """
   xp = xp_of(kin.v_base, kin.qdot, rate_map)
-  rt = kin.rot_base.T  # world -> base frame
-  h = xp.asarray(rate_map) @ xp.concatenate([rt @ kin.v_base, rt @ kin.w_base, kin.qdot])
-  return h[:3], h[3:]
+  rt = transpose(kin.rot_base)  # world -> base frame
+  x = xp.concatenate([matvec(rt, kin.v_base), matvec(rt, kin.w_base), kin.qdot], axis=-1)
+  h = matvec(xp.asarray(rate_map), x)
+  return h[..., :3], h[..., 3:]
 
 
 def system_penalty(v_c, w_c, w_v_sys, w_w_sys):
@@ -59,7 +62,8 @@ def system_penalty(v_c, w_c, w_v_sys, w_w_sys):
   r_fine can also be lowered by the arms holding the target against a turning base.
   """
   xp = xp_of(v_c, w_c)
-  return w_v_sys * xp.sum(xp.sqrt(xp.abs(v_c))) + w_w_sys * xp.sum(xp.sqrt(xp.abs(w_c)))
+  root = lambda x: xp.sum(xp.sqrt(xp.abs(x)), axis=-1)
+  return w_v_sys * root(v_c) + w_w_sys * root(w_c)
 
 
 def joint_velocity_penalty(qdot, w_qvel):
@@ -91,12 +95,12 @@ def arm_energy(dq_unit, w_arms):
 
 def thrust_energy(unit_wrench, w_thrust):
   """w_th * sum f_b^2, applied (filtered) thrust as a fraction of f_max."""
-  return w_thrust * _sq(unit_wrench[0:3])
+  return w_thrust * _sq(unit_wrench[..., 0:3])
 
 
 def wheel_energy(unit_wrench, w_wheel):
   """w_rt * sum tau_b^2, applied (filtered) wheel torque as a fraction of tau_max."""
-  return w_wheel * _sq(unit_wrench[3:6])
+  return w_wheel * _sq(unit_wrench[..., 3:6])
 
 
 def collision_penalty(n_collisions, w_collision):
@@ -124,7 +128,7 @@ def reward_terms(kin, tau, action, prev_action, unit_wrench, n_collisions, rw, r
       "qvel": joint_velocity_penalty(kin.qdot, rw.w_qvel),
       "torque": joint_torque_penalty(tau, rw.w_torque),
       "jitter": jitter_penalty(action, prev_action, rw.w_jitter),
-      "arms": arm_energy(action[0:14], rw.w_arms),
+      "arms": arm_energy(action[..., 0:14], rw.w_arms),
       "thrust": thrust_energy(unit_wrench, rw.w_thrust),
       "wheel": wheel_energy(unit_wrench, rw.w_wheel),
       "collision": collision_penalty(n_collisions, rw.w_collision),

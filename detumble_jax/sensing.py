@@ -1,7 +1,7 @@
 """Sensors as flown: gyro, navigation filter, joint encoders, a lagging target estimate.
 
 Pure array functions (numpy or jax.numpy, arrays.xp_of) shared by the MJX env and the C
-MuJoCo replayer. Every random number comes in as an array of standard normals; the state
+MuJoCo replayer, on one episode's arrays or a block of episodes (leading axes). Every random number comes in as an array of standard normals; the state
 that a sensor carries from one policy step to the next is a SensorState. Per episode:
 N_EPISODE_NORMALS normals (the gyro's initial bias); per policy step, the reset's
 observation included: N_STEP_NORMALS normals (layout in STEP_*) and the 6 normals of the
@@ -20,7 +20,7 @@ config.py's sensing group holds the constants; all zero is today's exact observa
 import math
 from typing import NamedTuple
 
-from detumble_jax.arrays import xp_of
+from detumble_jax.arrays import matvec, transpose, xp_of
 
 N_EPISODE_NORMALS = 3  # the gyro bias at reset
 N_STEP_NORMALS = 23
@@ -35,7 +35,7 @@ class SensorState(NamedTuple):
   gyro_bias: object  # (3,) rad/s
   twist: object  # (6,) measured v_b (m/s) and w_b (rad/s) at the last step
   q: object  # (14,) measured joint angles at the last step, rad
-  target: object  # (latency, 6) target estimates (m/s, rad/s) not yet delivered, oldest first
+  target: object  # (..., latency, 6) target estimates (m/s, rad/s) not yet delivered, oldest first
 
 
 class Measurement(NamedTuple):
@@ -110,38 +110,41 @@ def finite_difference(x, x_previous, dt):
 
 
 def delay_line(buffer, value):
-  """(the value pushed len(buffer) steps ago, the buffer with `value` pushed).
+  """(the value pushed n steps ago, the buffer with `value` pushed).
 
-  buffer (n, ...) holds the last n values, oldest first; n = 0 is no delay (value itself).
+  buffer (..., n, k) holds the last n values (..., k), oldest first; n = 0 is no delay
+  (value itself).
   """
-  if buffer.shape[0] == 0:
+  if buffer.shape[-2] == 0:
     return value, buffer
   xp = xp_of(buffer, value)
-  return buffer[0], xp.concatenate([buffer[1:], value[None]])
+  return buffer[..., 0, :], xp.concatenate([buffer[..., 1:, :], value[..., None, :]], axis=-2)
 
 
 def filled_delay_line(value, n):
-  """A delay line of n copies of value: for n steps it returns value."""
+  """A delay line (..., n, k) of n copies of value (..., k): for n steps it returns value."""
   xp = xp_of(value)
-  return xp.broadcast_to(value, (n,) + value.shape) * 1.0
+  shape = value.shape[:-1] + (n,) + value.shape[-1:]
+  return xp.broadcast_to(value[..., None, :], shape) * 1.0
 
 
 def target_estimate(kin, unit, cfg):
   """observe's noisy target estimate (v_deb m/s, w_deb rad/s), base frame, now (unit: 6 normals)."""
   xp = xp_of(kin.v_deb, unit)
-  rt = kin.rot_base.T  # world -> base frame
+  rt = transpose(kin.rot_base)  # world -> base frame
   sigma = xp.asarray([cfg.noise.v_deb] * 3 + [cfg.noise.w_deb] * 3)
-  noisy = xp.concatenate([kin.v_deb, kin.w_deb]) + sigma * unit
-  return xp.concatenate([rt @ noisy[0:3], rt @ noisy[3:6]])
+  noisy = xp.concatenate([kin.v_deb, kin.w_deb], axis=-1) + sigma * unit
+  return xp.concatenate([matvec(rt, noisy[..., 0:3]), matvec(rt, noisy[..., 3:6])], axis=-1)
 
 
 def base_twist(kin, bias, step_unit, cfg):
   """Measured (v_b m/s, w_b rad/s), base frame: navigation filter and gyro."""
   xp = xp_of(kin.v_base, bias, step_unit)
-  s, rt = cfg.sensing, kin.rot_base.T
-  v = rt @ kin.v_base + s.base_velocity_sigma * step_unit[STEP_VELOCITY]
-  w = gyro_rate(rt @ kin.w_base, bias, step_unit[STEP_GYRO], s.gyro_arw, policy_dt(cfg))
-  return xp.concatenate([v, w])
+  s, rt = cfg.sensing, transpose(kin.rot_base)
+  v = matvec(rt, kin.v_base) + s.base_velocity_sigma * step_unit[..., STEP_VELOCITY]
+  w = gyro_rate(matvec(rt, kin.w_base), bias, step_unit[..., STEP_GYRO], s.gyro_arw,
+                policy_dt(cfg))
+  return xp.concatenate([v, w], axis=-1)
 
 
 def joint_angles(kin, step_unit, cfg):
@@ -149,7 +152,7 @@ def joint_angles(kin, step_unit, cfg):
   s = cfg.sensing
   if not encoders_active(cfg):
     return kin.q
-  return encoder_angles(kin.q, step_unit[STEP_ENCODERS], s.encoder_noise, s.encoder_counts)
+  return encoder_angles(kin.q, step_unit[..., STEP_ENCODERS], s.encoder_noise, s.encoder_counts)
 
 
 def joint_rates(kin, q, q_previous, cfg):
@@ -161,7 +164,7 @@ def joint_rates(kin, q, q_previous, cfg):
 
 def initial_bias(episode_unit, cfg):
   """The gyro bias at reset (rad/s, base frame): drawn from the stationary distribution."""
-  return cfg.sensing.gyro_bias_sigma * episode_unit[0:3]
+  return cfg.sensing.gyro_bias_sigma * episode_unit[..., 0:3]
 
 
 def first_measurement(kin, episode_unit, step_unit, target_unit, cfg):
@@ -174,7 +177,7 @@ def first_measurement(kin, episode_unit, step_unit, target_unit, cfg):
   q = joint_angles(kin, step_unit, cfg)
   target = target_estimate(kin, target_unit, cfg)
   qdot = kin.qdot if not encoders_active(cfg) else xp.zeros_like(q)
-  meas = Measurement(target, twist, xp.zeros(6), q, qdot)
+  meas = Measurement(target, twist, xp.zeros_like(twist), q, qdot)
   state = SensorState(bias, twist, q, filled_delay_line(target, cfg.sensing.target_latency_steps))
   return meas, state
 
@@ -182,7 +185,7 @@ def first_measurement(kin, episode_unit, step_unit, target_unit, cfg):
 def measure(kin, state: SensorState, step_unit, target_unit, cfg):
   """(Measurement, SensorState) one policy step after `state`; kin is the true state now."""
   s, dt = cfg.sensing, policy_dt(cfg)
-  bias = gauss_markov_step(state.gyro_bias, step_unit[STEP_BIAS], s.gyro_bias_sigma,
+  bias = gauss_markov_step(state.gyro_bias, step_unit[..., STEP_BIAS], s.gyro_bias_sigma,
                            s.gyro_bias_tau, dt)
   twist = base_twist(kin, bias, step_unit, cfg)
   q = joint_angles(kin, step_unit, cfg)

@@ -20,12 +20,14 @@ def quat_to_mat(q):
   """Rotation matrix (..., 3, 3) (body to world) of unit quaternions (..., 4), w x y z."""
   xp = xp_of(q)
   w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-  rows = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-          [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-          [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+  xx, yy, zz = x * x, y * y, z * z
+  xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+  rows = [[1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)],
+          [2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)],
+          [2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)]]
   if xp is np:  # one array from the nine entries: 3x faster than stacking in the replay loop
-    m = np.array(rows)
-    return m if m.ndim == 2 else np.moveaxis(m, (0, 1), (-2, -1))
+    m = np.array(rows)  # (3, 3, ...)
+    return m.transpose(tuple(range(2, m.ndim)) + (0, 1))
   return xp.stack([xp.stack(r, axis=-1) for r in rows], axis=-2)
 
 
@@ -57,7 +59,11 @@ def free_body_velocity(qvel6, quat, com_local):
   MuJoCo's free-joint qvel holds the world-frame velocity of the body origin and the
   angular velocity in the body frame; com_local is the CoM in the body frame (m).
   """
-  rot = quat_to_mat(quat)
+  return rotated_body_velocity(qvel6, quat_to_mat(quat), com_local)
+
+
+def rotated_body_velocity(qvel6, rot, com_local):
+  """free_body_velocity of a body whose rotation matrix (body to world) is rot."""
   w_world = matvec(rot, qvel6[..., 3:6])
   v_com = qvel6[..., 0:3] + cross(w_world, matvec(rot, com_local))
   return v_com, w_world

@@ -22,7 +22,8 @@ vectors', as in arrays.py).
 
 from typing import NamedTuple
 
-from detumble_jax.arrays import free_body_velocity, matvec, quat_to_mat, transpose, xp_of
+from detumble_jax.arrays import (free_body_velocity, matvec, quat_to_mat, rotated_body_velocity,
+                                 transpose, xp_of)
 
 OBS_SIZE = 66
 N_RATES = 18  # obs[0:18]: the base and target velocities and accelerations
@@ -41,12 +42,12 @@ class Kinematics(NamedTuple):
 
 def read_kinematics(qpos, qvel, idx, base_com, target_com):
   """Kinematics from generalized coordinates; *_com are CoM positions in body frames (m)."""
-  base_quat = qpos[..., idx.base_qpos[3:7]]
-  v_base, w_base = free_body_velocity(qvel[..., idx.base_qvel], base_quat, base_com)
+  rot_base = quat_to_mat(qpos[..., idx.base_qpos[3:7]])
+  v_base, w_base = rotated_body_velocity(qvel[..., idx.base_qvel], rot_base, base_com)
   v_deb, w_deb = free_body_velocity(
       qvel[..., idx.target_qvel], qpos[..., idx.target_qpos[3:7]], target_com)
   return Kinematics(v_base, w_base, v_deb, w_deb, qpos[..., idx.arm_qpos],
-                    qvel[..., idx.arm_qvel], quat_to_mat(base_quat))
+                    qvel[..., idx.arm_qvel], rot_base)
 
 
 def observation(kin: Kinematics, prev_base_twist, noise_unit, prev_action, cfg):

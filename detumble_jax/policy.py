@@ -81,13 +81,31 @@ def tanh_mode(logits):
   return np.tanh(logits[..., : logits.shape[-1] // 2])
 
 
+# OpenBLAS's float32 product, on the 2-core CPU machine of bench/README.md, multiplied the
+# policy's (128, 256) x (256, 256) blocks 2-4 times slower until one product of the process
+# had packed a large right-hand panel (384 x 4096 floats, 6 MB); the slowdown then stayed gone.
+_PRIME_PANEL = (384, 4096)
+_blas_primed = False
+
+
+def prime_blas():
+  """Runs one float32 product with a large packed panel, once per process (~10 ms)."""
+  global _blas_primed  # pylint: disable=global-statement
+  if not _blas_primed:
+    k, n = _PRIME_PANEL
+    np.ones((64, k), np.float32) @ np.ones((k, n), np.float32)
+    _blas_primed = True
+
+
 class MlpPolicy:
-  """A deterministic Brax PPO policy held as float32 NumPy arrays (picklable)."""
+  """A deterministic Brax PPO policy held as float32 NumPy arrays (picklable); maps one
+  observation (66,) or a block of them (B, 66)."""
 
   def __init__(self, layers, mean, std, activation, step=None, distribution="tanh_normal"):
     if activation not in ACTIVATIONS:
       raise PolicyError(f"activation {activation!r} has no NumPy version; "
                         f"known: {', '.join(sorted(ACTIVATIONS))}")
+    prime_blas()
     self.layers = [(np.asarray(k, np.float32), np.asarray(b, np.float32)) for k, b in layers]
     self.mean = np.asarray(mean, np.float32)
     self.std = np.asarray(std, np.float32)
@@ -102,10 +120,13 @@ class MlpPolicy:
 
 
 class ZeroPolicy:
-  """All-zero actions: servos hold the current joint angles, no base wrench."""
+  """All-zero actions: servos hold the current joint angles, no base wrench; (66,) -> (20,),
+  or a block (B, 66) -> (B, 20) (batched)."""
+
+  batched = True
 
   def __call__(self, obs):
-    return np.zeros(ACTION_SIZE)
+    return np.zeros(np.shape(obs)[:-1] + (ACTION_SIZE,))
 
 
 def _setting(cfg, dotted):

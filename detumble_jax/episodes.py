@@ -229,11 +229,6 @@ def twist(kin):
   return np.concatenate([kin.v_base, kin.w_base], axis=-1)
 
 
-def select(kin, mask):
-  """The Kinematics of the episodes where mask is True."""
-  return type(kin)(*(np.asarray(f)[mask] for f in kin))
-
-
 # --- records ------------------------------------------------------------------------------
 def block_records(n, steps, nq, nv, keep):
   """NaN-filled records of n episodes (replay.records with an episode axis): those in keep,
@@ -322,13 +317,17 @@ class Lane:
     physical = {"joint_torque": tau, "collisions": n_col,
                 "arm_work": arm_work(qvel_before, got, self.rp.idx, phys.dt),
                 "reward_terms": np.stack([terms[t] for t in rewards.TERMS], axis=-1)}
-    for v in physical.values():  # MuJoCo reset these episodes' state: no physics to record
-      v[sim_bad] = np.nan
+    if sim_bad.any():
+      for v in physical.values():  # MuJoCo reset these episodes' state: no physics to record
+        v[sim_bad] = np.nan
     store(self.rec, ids, k, {"action": action, "wrench": ctrl[:, control.N_JOINTS:],
                              "reward": np.where(bad, 0.0, rewards.total_reward(terms)),
                              **physical})
-    ok = ~sim_bad
-    store(self.rec, ids[ok], k + 1, state_values(qpos[ok], qvel[ok], select(kin, ok), obs[ok]))
+    state, kept = state_values(qpos, qvel, kin, obs), ids
+    if sim_bad.any():  # no state after a reset
+      ok = ~sim_bad
+      state, kept = {name: v[ok] for name, v in state.items()}, ids[ok]
+    store(self.rec, kept, k + 1, state)
     self.obs[live], self.prev_action[live], self.unit_wrench[live] = obs, action, wrench
     self.base_twist[live] = twist(kin)
     if bad.any():

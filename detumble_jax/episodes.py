@@ -382,6 +382,9 @@ class Engine:
   def __init__(self, cfg, threads=1):
     self.cfg = cfg
     self.rp = replay.Replayer(cfg)
+    if self.rp.sensing or self.rp.actuation:
+      raise ValueError("the episode engine does not model sensing or actuation as flown yet; "
+                       "replay.run_episode does")
     self.physics = Physics(self.rp, threads)
     self.shared = Shared(self.rp)
     # one thread calls the physics, so that numpy runs here meanwhile (threads > 1)

@@ -4,7 +4,9 @@ run_episode plays one episode in one MjData: the reference that the episode engi
 (episodes.py, which steps blocks of episodes together) is tested against.
 
 One policy step is DetumbleEnv.step: actuator_controls, substeps mj_step, read_kinematics,
-reward_terms, the unstable check and observation, all the same array functions. The state
+reward_terms, the unstable check and observation, all the same array functions; with the
+config's sensing and actuation as flown, sensing.measure and control.flight_actuator_controls
+as in the env, their random numbers from the episode's FlightNormals. The state
 starts as DetumbleEnv.reset_from_draw: the capture keyframe, the target moving with the
 draw's v0, w0 (world, at its CoM) and carrying the draw's mass, inertia and CoM.
 
@@ -16,6 +18,7 @@ stop are NaN.
 import contextlib
 import math
 import types
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -66,15 +69,27 @@ def quiet_warnings():
     mujoco.set_mju_user_warning(old)
 
 
-def refuse_flight_models(cfg) -> None:
-  """ValueError for a config with sensing or actuation as flown: the MJX env models them
-  (sensing.py, actuation.py), this replayer does not yet, and would replay Table I's exact
-  sensors and continuous wrench instead."""
-  flight = [name for name, mod in (("sensing", sensing), ("actuation", actuation))
-            if hasattr(cfg, name) and mod.active(cfg)]
-  if flight:
-    raise ValueError(f"the CPU replayer does not model {' or '.join(flight)} as flown yet; "
-                     f"this config sets {', '.join(f'{n}.*' for n in flight)}")
+class FlightNormals(NamedTuple):
+  """One episode's standard normals of the sensors and actuators as flown (config sensing,
+  actuation); they do not act where those groups are off."""
+  sensor_episode: np.ndarray  # (sensing.N_EPISODE_NORMALS,): the gyro bias at reset
+  sensor_steps: np.ndarray  # (steps + 1, sensing.N_STEP_NORMALS): one row per observation
+  actuators: np.ndarray  # (actuation.N_EPISODE_NORMALS,): thrust errors and misalignments
+
+
+def flight_normals(rng, steps) -> FlightNormals:
+  """An episode's FlightNormals drawn from the generator rng."""
+  return FlightNormals(rng.standard_normal(sensing.N_EPISODE_NORMALS),
+                       rng.standard_normal((steps + 1, sensing.N_STEP_NORMALS)),
+                       rng.standard_normal(actuation.N_EPISODE_NORMALS))
+
+
+def zero_flight_normals(steps) -> FlightNormals:
+  """FlightNormals of zeros: the sensors' and actuators' deterministic parts alone
+  (quantization, latency, modulation, delay), no noise and no errors."""
+  return FlightNormals(np.zeros(sensing.N_EPISODE_NORMALS),
+                       np.zeros((steps + 1, sensing.N_STEP_NORMALS)),
+                       np.zeros(actuation.N_EPISODE_NORMALS))
 
 
 class Replayer:
@@ -82,7 +97,8 @@ class Replayer:
 
   def __init__(self, cfg):
     self.cfg = plain(cfg)
-    refuse_flight_models(self.cfg)
+    self.sensing = sensing.active(self.cfg)  # sensors as flown (sensing.py)
+    self.actuation = actuation.active(self.cfg)  # actuators as flown (actuation.py)
     self.model = model_lib.load_model(self.cfg)
     self.data = mujoco.MjData(self.model)
     self.idx = model_lib.scene_index(self.model)
@@ -212,7 +228,47 @@ def _store_step(rec, k, action, ctrl, tau, work, terms, reward, n_col):
   rec["reward_terms"][k] = [terms[name] for name in rewards.TERMS]
 
 
-def _loop(rp, draw, policy, noise, steps, rec):
+def first_observation(rp, kin, noise0, flight):
+  """The reset's observation and the sensor state (None with Table I's exact sensors)."""
+  cfg, zeros = rp.cfg, np.zeros(control.N_JOINTS + control.N_WRENCH)
+  if not rp.sensing:
+    return observe.sanitize(observe.observation(kin, np.zeros(6), noise0, zeros, cfg)), None
+  meas, sensors = sensing.first_measurement(kin, flight.sensor_episode, flight.sensor_steps[0],
+                                            noise0, cfg)
+  return observe.sanitize(observe.measured_observation(meas, zeros, cfg)), sensors
+
+
+def next_observation(rp, kin, base_twist, sensors, noise_k, step_normals, a):
+  """The observation after a policy step and the new sensor state: DetumbleEnv.step's."""
+  cfg = rp.cfg
+  if sensors is None:
+    return observe.sanitize(observe.observation(kin, base_twist, noise_k, a, cfg)), None
+  meas, sensors = sensing.measure(kin, sensors, step_normals, noise_k, cfg)
+  return observe.sanitize(observe.measured_observation(meas, a, cfg)), sensors
+
+
+def first_actuators(rp, flight):
+  """(the episode's actuation.ActuatorDraw, its empty delay line), or None with the
+  continuous, exact, immediate wrench."""
+  if not rp.actuation:
+    return None
+  delay = np.zeros((rp.cfg.actuation.wrench_delay_steps, control.N_WRENCH))
+  return actuation.actuator_draw(flight.actuators, rp.cfg), delay
+
+
+def controls(rp, q, action, unit_wrench, actuators):
+  """(ctrl, new unit wrench, the unit wrench acting over the step, new actuator state):
+  DetumbleEnv.step's controls."""
+  if actuators is None:
+    ctrl, unit_wrench = control.actuator_controls(q, action, unit_wrench, rp.cfg)
+    return ctrl, unit_wrench, unit_wrench, None
+  draw, delay = actuators
+  ctrl, unit_wrench, applied, delay = control.flight_actuator_controls(
+      q, action, unit_wrench, delay, draw, rp.cfg)
+  return ctrl, unit_wrench, applied, (draw, delay)
+
+
+def _loop(rp, draw, policy, noise, flight, steps, rec):
   """The policy steps of DetumbleEnv.step; returns the number done."""
   cfg, m, d, idx = rp.cfg, rp.model, rp.data, rp.idx
   com = np.asarray(draw.com, np.float64)
@@ -223,11 +279,13 @@ def _loop(rp, draw, policy, noise, steps, rec):
   prev_action = np.zeros(control.N_JOINTS + control.N_WRENCH)
   unit_wrench = np.zeros(control.N_WRENCH)
   base_twist = np.concatenate([kin.v_base, kin.w_base])
-  obs = observe.sanitize(observe.observation(kin, np.zeros(6), noise[0], prev_action, cfg))
+  obs, sensors = first_observation(rp, kin, noise[0], flight)
+  actuators = first_actuators(rp, flight)
   _store_state(rec, 0, d, kin, obs)
   for k in range(steps):
     action = np.asarray(policy(obs), np.float64)
-    ctrl, unit_wrench = control.actuator_controls(d.qpos[arm_qpos], action, unit_wrench, cfg)
+    ctrl, unit_wrench, applied, actuators = controls(rp, d.qpos[arm_qpos], action, unit_wrench,
+                                                     actuators)
     d.ctrl[:] = ctrl
     work = _substeps(m, d, n_sub, arm_qvel, servo, dt)
     sim_bad = _bad_state(warnings)
@@ -235,10 +293,11 @@ def _loop(rp, draw, policy, noise, steps, rec):
     a = np.clip(action, -1.0, 1.0)
     n_col = model_lib.colliding_pairs_cpu(m, d)
     tau = np.array(d.actuator_force[servo])
-    terms = rewards.reward_terms(kin, tau, action, prev_action, unit_wrench, n_col, cfg.reward,
+    terms = rewards.reward_terms(kin, tau, action, prev_action, applied, n_col, cfg.reward,
                                  rp.system_rate_map)
     bad = sim_bad or bool(observe.implausible(d.qpos, d.qvel, kin, idx, cfg.termination))
-    obs = observe.sanitize(observe.observation(kin, base_twist, noise[k + 1], a, cfg))
+    obs, sensors = next_observation(rp, kin, base_twist, sensors, noise[k + 1],
+                                    flight.sensor_steps[k + 1], a)
     reward = 0.0 if bad else float(rewards.total_reward(terms))
     _store_step(rec, k, action, ctrl, tau, work, terms, reward, n_col)
     if not sim_bad:
@@ -250,8 +309,10 @@ def _loop(rp, draw, policy, noise, steps, rec):
   return steps
 
 
-def run_episode(rp, draw, policy, noise, steps=None):
-  """One episode from a TargetDraw; noise is (steps+1, 6) standard normals, one per observation.
+def run_episode(rp, draw, policy, noise, steps=None, flight=None):
+  """One episode from a TargetDraw; noise is (steps+1, 6) standard normals, one per observation
+  (the target estimate's), flight the FlightNormals of the sensors and actuators as flown
+  (None: zero_flight_normals).
 
   policy maps the 66-float observation to 20 actions. Returns the arrays described in the
   module docstring plus time (s), steps done, the draw, and the coupled system's momentum
@@ -261,13 +322,14 @@ def run_episode(rp, draw, policy, noise, steps=None):
   noise = np.asarray(noise, np.float64)
   if noise.shape != (steps + 1, 6):
     raise ValueError(f"noise has shape {noise.shape}, expected {(steps + 1, 6)}")
+  flight = zero_flight_normals(steps) if flight is None else flight
   m, d = rp.model, rp.data
   rec = records(steps, m.nq, m.nv)
   with quiet_warnings(), target_params(rp, draw):
     initial_state(rp, draw)
     p0, l0 = momentum(m, d)
     mass_total = float(m.body_subtreemass[0])
-    done = _loop(rp, draw, policy, noise, steps, rec)
+    done = _loop(rp, draw, policy, noise, flight, steps, rec)
     stable = not rec["unstable"].any()
     p1, l1 = momentum(m, d) if stable else (np.full(3, np.nan), np.full(3, np.nan))
   rec.update({f"reward/{t}": rec["reward_terms"][:, i] for i, t in enumerate(rewards.TERMS)})

@@ -231,6 +231,13 @@ def test_flight_controls_delay_the_modulated_wrench(cfg):
   np.testing.assert_allclose(ctrl[14:], [2.5, 0.0, 0.0, 0.5, 0.0, 0.0])
 
 
+@pytest.fixture(scope="module")
+def flight_env():
+  """The MJX env with everything as flown (tactical IMU), its reset_from_draw and step jit'd."""
+  env = env_lib.DetumbleEnv(flight_config())
+  return env, jax.jit(env.reset_from_draw), jax.jit(env.step)
+
+
 # --- the env ------------------------------------------------------------------------------
 def test_defaults_leave_the_env_unchanged(env, step):
   """Default config: the state holds Table I's info only, and each step's observation and
@@ -263,12 +270,11 @@ def test_defaults_leave_the_env_unchanged(env, step):
     assert float(state.reward) == pytest.approx(float(rewards.total_reward(terms)), rel=1e-5)
 
 
-def test_flight_env_runs_finite():
+def test_flight_env_runs_finite(flight_env):
   """Everything on (tactical IMU): 20 steps of random actions stay finite, the state keeps
   its structure, and the observation is no longer the exact one."""
-  env = env_lib.DetumbleEnv(flight_config())
+  env, _, step = flight_env
   cfg = env.config
-  step = jax.jit(env.step)
   state = jax.jit(env.reset)(jax.random.PRNGKey(0))
   structure = jax.tree.structure(state)
   assert state.info["sensors"].target.shape == (5, 6)
@@ -289,14 +295,68 @@ def test_flight_env_runs_finite():
   assert not np.allclose(state.info["actuators"].force_rotation, np.eye(3))
 
 
-def test_cpu_replayer_refuses_flight_configs_it_does_not_model():
-  """Until the replayer models them, a flight config is one clear error, never a silent replay."""
-  import pytest  # pylint: disable=import-outside-toplevel
-  from detumble_jax import config as config_lib, replay  # pylint: disable=import-outside-toplevel
-  replay.Replayer(config_lib.default_config())  # Table I's sensors: replayed
-  for group, key, value in (("sensing", "target_latency_steps", 5),
-                            ("actuation", "thruster_min_on_time", 0.005)):
-    cfg = config_lib.default_config()
-    cfg[group][key] = value
-    with pytest.raises(ValueError, match=f"does not model {group}"):
-      replay.Replayer(cfg)
+# --- the CPU replayer ----------------------------------------------------------------------
+# The MJX env in float32 against the replayer in float64 (tests/test_replay.py's bounds).
+TOL = {"qpos": 2e-5, "qvel": 3e-4, "obs": 5e-4}
+REWARD_ATOL, REWARD_RTOL = 1e-2, 1e-3
+ENCODED = slice(18, 46)  # the observation's joint angles (rad) and rates (rad/s)
+
+
+def flight_rollout(flight_env, draw, actions, key=7):
+  """MJX states, observations and rewards of an open-loop episode, and the normals its keys
+  drew (DetumbleEnv.reset_from_draw's and step's splits): (arrays, noise, FlightNormals)."""
+  from detumble_jax import initial, replay  # pylint: disable=import-outside-toplevel
+  _, reset, step = flight_env
+  rng, k_noise = jax.random.split(jax.random.PRNGKey(key))
+  _, k_episode, k_step, k_actuators = jax.random.split(rng, 4)
+  noise, step_normals = [jax.random.normal(k_noise, (6,))], [
+      jax.random.normal(k_step, (sensing.N_STEP_NORMALS,))]
+  state = reset(rng, initial.TargetDraw(*(jp.asarray(x, jp.float32) for x in draw)),
+                jp.int32(0), jp.float32(1.0), k_noise)
+  out = {"qpos": [state.pipeline_state.qpos], "qvel": [state.pipeline_state.qvel],
+         "obs": [state.obs], "reward": []}
+  for a in actions:
+    _, k_noise, k_sensor = jax.random.split(state.info["rng"], 3)
+    noise.append(jax.random.normal(k_noise, (6,)))
+    step_normals.append(jax.random.normal(k_sensor, (sensing.N_STEP_NORMALS,)))
+    state = step(state, jp.asarray(a, jp.float32))
+    for k in ("qpos", "qvel"):
+      out[k].append(getattr(state.pipeline_state, k))
+    out["obs"].append(state.obs)
+    out["reward"].append(state.reward)
+  f64 = lambda v: np.asarray(jp.stack(v) if isinstance(v, list) else v, np.float64)
+  normals = replay.FlightNormals(
+      f64(jax.random.normal(k_episode, (sensing.N_EPISODE_NORMALS,))), f64(step_normals),
+      f64(jax.random.normal(k_actuators, (actuation.N_EPISODE_NORMALS,))))
+  return {k: f64(v) for k, v in out.items()}, f64(noise), normals
+
+
+def test_cpu_replayer_matches_the_flight_env(flight_env):
+  """The same draw, actions and random normals: the replayer's flight sensors and actuators
+  give the MJX env's states, observations and rewards."""
+  from detumble_jax import replay  # pylint: disable=import-outside-toplevel
+  rp = replay.Replayer(flight_config())
+  assert rp.sensing and rp.actuation
+  draw = rp.draw(np.random.default_rng(3).random(13))
+  actions = np.random.default_rng(4).uniform(-1.2, 1.2, (40, 20))
+  ref, noise, normals = flight_rollout(flight_env, draw, actions)
+  ep = replay.run_episode(rp, draw, replay.open_loop(actions), noise, len(actions), normals)
+  si = lambda o: observe.decode_rates(o, rp.cfg)
+  ep["obs"], ref["obs"] = si(ep["obs"]), si(ref["obs"])
+  ep_encoders, ref_encoders = ep["obs"][:, ENCODED].copy(), ref["obs"][:, ENCODED].copy()
+  for k, tol in TOL.items():
+    if k == "obs":  # the encoders' entries below, in counts
+      ep[k][:, ENCODED], ref[k][:, ENCODED] = 0.0, 0.0
+    np.testing.assert_allclose(ep[k], ref[k], rtol=0, atol=tol, err_msg=k)
+  # float32 angles within 3e-6 rad of float64 ones round to the other count where they lie
+  # that close to a count's edge: angles differ by at most a count, rates (differences of
+  # two angles over a step) by at most two counts per step
+  diff, quantum = np.abs(ep_encoders - ref_encoders), np.repeat([STEP, 2.0 * STEP / DT], 14)
+  assert np.all(diff <= quantum + TOL["obs"])
+  assert np.mean(diff > TOL["obs"]) < 0.02  # and that is rare
+  np.testing.assert_allclose(ep["reward"], ref["reward"], rtol=REWARD_RTOL, atol=REWARD_ATOL)
+  # the flight models acted: a lagging target estimate, modulated thrust
+  exact = observe.decode_rates(replay.run_episode(
+      replay.Replayer(config_lib.default_config()), draw, replay.open_loop(actions), noise,
+      len(actions))["obs"], rp.cfg)
+  assert np.abs(exact[5:, 0:6] - ep["obs"][5:, 0:6]).max() > 1e-4

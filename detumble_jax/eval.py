@@ -2,7 +2,8 @@
 
   python -m detumble_jax.eval [--checkpoint DIR] [--episodes N] [--policy ppo|baseline|zero]
                               [--seed S] [--out DIR] [--workers W] [--nominal] [--video]
-                              [--steps T] [--suite protocol|robustness]
+                              [--steps T] [--suite protocol|robustness|flight]
+                              [--conditions NAME ...]
 
 The episodes run on the episode engine (episodes.py) in blocks, their physics on --workers
 threads. Episode i draws its target and its observation noise from
@@ -72,10 +73,13 @@ def parse_args(argv):
   p.add_argument("--checkpoint", default=None,
                  help=f"run directory (config.json + checkpoints/); default {DEFAULT_CHECKPOINT}")
   p.add_argument("--episodes", type=int, default=None,
-                 help="random episodes (default 1000; per condition and policy with --suite "
-                      "robustness, default 100)")
-  p.add_argument("--suite", default="protocol", choices=("protocol", "robustness"),
-                 help="the paper's protocol, or every policy under the robustness conditions")
+                 help="random episodes (default 1000; per condition and policy with a "
+                      "--suite, default 100)")
+  p.add_argument("--suite", default="protocol", choices=("protocol",) + tuple(robustness.SUITES),
+                 help="the paper's protocol, or every policy under the robustness conditions "
+                      "or the sensors and actuators as flown (detumble_jax/robustness.py)")
+  p.add_argument("--conditions", nargs="+", default=None, metavar="NAME",
+                 help="with --suite: these of its conditions only")
   p.add_argument("--policy", default="ppo", type=policy_kind,
                  help=f"{', '.join(policy_lib.KINDS)}, or an exported file: "
                       f"{', '.join(f'{f}:FILE' for f in EXPORTED)} (python -m detumble_jax.export)")
@@ -89,11 +93,15 @@ def parse_args(argv):
                  help="policy steps per episode (default: the config's timing.episode_steps)")
   args = p.parse_args(argv)
   if args.episodes is None:
-    args.episodes = 100 if args.suite == "robustness" else 1000
+    args.episodes = 1000 if args.suite == "protocol" else 100
   for name, low in (("episodes", 1), ("workers", 1), ("seed", 0), ("steps", 1)):
     value = getattr(args, name)
     if value is not None and value < low:
       raise EvalError(f"--{name} must be >= {low}, got {value}")
+  if args.conditions and args.suite == "protocol":
+    raise EvalError("--conditions needs --suite robustness or flight")
+  if args.conditions:
+    robustness.chosen(robustness.SUITES[args.suite], args.conditions)  # ValueError: one line
   return args
 
 
@@ -143,11 +151,11 @@ def prepare(args):
 
 
 def prepare_suite(args):
-  """The robustness suite's inputs (config, checkpoint, PPO policy, results directory)."""
+  """A suite's inputs (config, checkpoint, PPO policy, results directory)."""
   from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
   cfg, ckpt, _ = load_env_config(args)
   mlp = checkpoints.load_policy(ckpt)
-  out, staging = report.prepare_out(args.out, "robustness")
+  out, staging = report.prepare_out(args.out, args.suite)
   return dict(cfg=cfg, ckpt=ckpt, mlp=mlp, out=out, staging=staging)
 
 
@@ -198,12 +206,14 @@ def evaluate(args, s):
 
 
 def run_suite(args, s):
-  """The robustness suite into s['staging']; returns its summary."""
+  """The chosen suite's conditions into s['staging']; returns its summary."""
   t0 = time.time()
+  suite = robustness.chosen(robustness.SUITES[args.suite], args.conditions)
   results = robustness.run_suite(s["cfg"], s["mlp"], args.episodes, args.seed, args.workers,
-                                 args.steps)
-  summary = {"episodes_per_run": args.episodes, "seed": args.seed, "checkpoint": str(s["ckpt"]),
-             "checkpoint_step": s["mlp"].step, "conditions": list(robustness.CONDITIONS),
+                                 args.steps, suite)
+  summary = {"suite": args.suite, "episodes_per_run": args.episodes, "seed": args.seed,
+             "checkpoint": str(s["ckpt"]), "checkpoint_step": s["mlp"].step,
+             "conditions": [c.name for c in suite],
              "policies": list(robustness.POLICIES), "results": results,
              "wall_s": time.time() - t0}
   robustness.write(s["staging"], summary)
@@ -214,13 +224,13 @@ def main(argv=None) -> int:
   """Entry point: one 'error: ...' line and exit code 2 on bad input."""
   try:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    s = prepare_suite(args) if args.suite == "robustness" else prepare(args)
+    s = prepare(args) if args.suite == "protocol" else prepare_suite(args)
   except (ValueError, OSError) as e:  # the project's input errors are ValueErrors
     print(f"error: {e}", file=sys.stderr)
     return EXIT_BAD_INPUT
   with report.published(s["staging"], s["out"]):
-    res = run_suite(args, s) if args.suite == "robustness" else evaluate(args, s)
-  if args.suite == "robustness":
+    res = evaluate(args, s) if args.suite == "protocol" else run_suite(args, s)
+  if args.suite != "protocol":
     print("\n".join(robustness.table_lines(res["results"])))
     print(f"results: {s['out']} ({res['wall_s']:.0f} s)")
   else:

@@ -1,6 +1,10 @@
-"""The robustness suite: every policy under off-nominal conditions, on the same seeds.
+"""The robustness suites: every policy under off-nominal conditions, on the same seeds.
 
-  python -m detumble_jax.eval --suite robustness [--episodes N] [--checkpoint DIR] [--seed S]
+  python -m detumble_jax.eval --suite robustness|flight [--episodes N] [--checkpoint DIR]
+                              [--seed S] [--conditions NAME ...]
+
+robustness: the physics, the target and Table I's sensors off-nominal (SUITE); flight: the
+sensors and actuators as flown, each alone and all together (FLIGHT_SUITE).
 
 Each condition (episodes.Condition, data for the episode engine) changes the env config
 (what the physics and sensors do; the policies are not told) or the drawn target; episode i
@@ -13,7 +17,7 @@ import sys
 
 import numpy as np
 
-from detumble_jax import episodes, metrics, policy as policy_lib, report
+from detumble_jax import config as config_lib, episodes, metrics, policy as policy_lib, report
 from detumble_jax.metrics import RESIDUALS
 
 POLICIES = policy_lib.KINDS
@@ -73,6 +77,22 @@ def com_offset(radius):
   return target
 
 
+def with_values(**groups):
+  """Env change: the given values of config groups, e.g. with_values(sensing={...})."""
+  def env(cfg):
+    c = copy.deepcopy(cfg)
+    for group, values in groups.items():
+      c[group].update(values)
+    return c
+  return env
+
+
+def flight_values(imu):
+  """{group: values} of every sensor and actuator as flown, with IMU_PRESETS[imu]."""
+  return {"sensing": {**config_lib.IMU_PRESETS[imu], **config_lib.FLIGHT_SENSING},
+          "actuation": dict(config_lib.FLIGHT_ACTUATION)}
+
+
 Condition = episodes.Condition
 SUITE = (
     Condition("nominal", env=copy.deepcopy),
@@ -86,19 +106,50 @@ SUITE = (
     Condition("thruster_x_50pct", env=thruster_x_efficiency(0.5)),
 )
 CONDITIONS = tuple(c.name for c in SUITE)
+_S, _A = config_lib.FLIGHT_SENSING, config_lib.FLIGHT_ACTUATION
+FLIGHT_SUITE = (
+    Condition("table_i", env=copy.deepcopy),  # the exact sensors, the continuous wrench
+    Condition("gyro_tactical", env=with_values(sensing=config_lib.IMU_PRESETS["tactical"])),
+    Condition("gyro_navigation", env=with_values(sensing=config_lib.IMU_PRESETS["navigation"])),
+    Condition("base_velocity", env=with_values(
+        sensing={"base_velocity_sigma": _S["base_velocity_sigma"]})),
+    Condition("encoders", env=with_values(sensing={
+        "encoder_counts": _S["encoder_counts"], "encoder_noise": _S["encoder_noise"]})),
+    Condition("target_latency", env=with_values(
+        sensing={"target_latency_steps": _S["target_latency_steps"]})),
+    Condition("thrusters_pwm", env=with_values(
+        actuation={"thruster_min_on_time": _A["thruster_min_on_time"]})),
+    Condition("thruster_errors", env=with_values(actuation={
+        "thruster_scale_sigma": _A["thruster_scale_sigma"],
+        "misalignment_sigma": _A["misalignment_sigma"]})),
+    Condition("wrench_delay", env=with_values(
+        actuation={"wrench_delay_steps": _A["wrench_delay_steps"]})),
+    Condition("flight_navigation", env=with_values(**flight_values("navigation"))),
+    Condition("flight_all", env=with_values(**flight_values("tactical"))),  # experiments/flight.py's
+)
+SUITES = {"robustness": SUITE, "flight": FLIGHT_SUITE}
 
 
-def condition(name) -> Condition:
+def condition(name, suite=SUITE) -> Condition:
   """The suite's condition of a name; ValueError if there is none."""
-  for c in SUITE:
+  for c in suite:
     if c.name == name:
       return c
-  raise ValueError(f"unknown robustness condition {name!r}")
+  raise ValueError(f"unknown condition {name!r}; this suite has {', '.join(c.name for c in suite)}")
 
 
-def condition_config(cfg, name):
+def chosen(suite, names=None) -> tuple:
+  """The suite's conditions of the given names, in the suite's order (all for None);
+  ValueError names an unknown one."""
+  if not names:
+    return tuple(suite)
+  wanted = {condition(n, suite).name for n in names}
+  return tuple(c for c in suite if c.name in wanted)
+
+
+def condition_config(cfg, name, suite=SUITE):
   """A copy of the env config under a condition."""
-  return condition(name).env(cfg)
+  return condition(name, suite).env(cfg)
 
 
 def adjust_draw(name, draw, rng, nominal_inertia):
@@ -122,10 +173,10 @@ def run_condition(cfg, cond, mlp, n, seed, workers, steps=None, bar=None):
   return {kind: metrics.summarize(cols[kind]) for kind in POLICIES}
 
 
-def run_suite(cfg, mlp, n, seed, workers, steps=None):
-  """{condition: {policy kind: summary}} over the whole suite (one progress bar)."""
-  with episodes.progress(len(SUITE) * len(POLICIES) * n, steps or cfg.timing.episode_steps) as bar:
-    return {c.name: run_condition(cfg, c, mlp, n, seed, workers, steps, bar) for c in SUITE}
+def run_suite(cfg, mlp, n, seed, workers, steps=None, suite=SUITE):
+  """{condition: {policy kind: summary}} over a suite's conditions (one progress bar)."""
+  with episodes.progress(len(suite) * len(POLICIES) * n, steps or cfg.timing.episode_steps) as bar:
+    return {c.name: run_condition(cfg, c, mlp, n, seed, workers, steps, bar) for c in suite}
 
 
 def table_lines(results):

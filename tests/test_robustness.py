@@ -42,3 +42,39 @@ def test_suite_runs_end_to_end(tmp_path):
     for kind in robustness.POLICIES:
       assert set(res["results"][name][kind]["residuals"]) == set(robustness.RESIDUALS)
   assert (out / "robustness.png").stat().st_size > 10_000
+
+
+def test_flight_conditions_change_only_their_sensors_or_actuators():
+  """Each flight condition sets its own values and leaves every other config value as it
+  was; flight_all is experiments/flight.py's env; the nominal ones replay Table I."""
+  from detumble_jax import actuation, sensing  # pylint: disable=import-outside-toplevel
+  from experiments import flight  # pylint: disable=import-outside-toplevel
+  cfg = default_config()
+  base = cfg.to_dict()
+  flat = lambda d: {(g, k): v for g, sub in d.items() if isinstance(sub, dict) for k, v in sub.items()}
+  changed = {}
+  for c in robustness.FLIGHT_SUITE:
+    new = c.env(cfg)
+    diff = {key for key, v in flat(new.to_dict()).items() if flat(base)[key] != v}
+    assert {g for g, _ in diff} <= {"sensing", "actuation"}, c.name
+    changed[c.name] = diff
+    assert (sensing.active(new) or actuation.active(new)) == bool(diff), c.name
+  assert changed["table_i"] == set()
+  assert changed["gyro_tactical"] == {("sensing", "gyro_arw"), ("sensing", "gyro_bias_sigma")}
+  assert changed["wrench_delay"] == {("actuation", "wrench_delay_steps")}
+  singles = set().union(*(changed[n] for n in changed if not n.startswith("flight_")))
+  assert changed["flight_all"] == singles  # all together is every single one at once
+  want = flight.config().env.to_dict()
+  got = robustness.condition_config(cfg, "flight_all", robustness.FLIGHT_SUITE).to_dict()
+  assert got["sensing"] == want["sensing"] and got["actuation"] == want["actuation"]
+
+
+def test_conditions_are_chosen_by_name_in_suite_order():
+  suite = robustness.FLIGHT_SUITE
+  names = [c.name for c in robustness.chosen(suite, ["flight_all", "encoders"])]
+  assert names == ["encoders", "flight_all"]
+  assert robustness.chosen(suite) == suite
+  with pytest.raises(ValueError, match="unknown condition 'rates_x2'"):
+    robustness.chosen(suite, ["rates_x2"])
+  assert eval_lib.main(["--suite", "flight", "--conditions", "moon", "--episodes", "1"]) == 2
+  assert eval_lib.main(["--conditions", "encoders"]) == 2

@@ -32,7 +32,7 @@ import contextlib
 import copy
 import dataclasses
 import sys
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import mujoco
 from mujoco import batch as mj_batch
@@ -78,22 +78,38 @@ class Condition:
 NOMINAL = Condition()
 
 
-def episode_inputs(rp, seed, i, steps, nominal=False, condition=NOMINAL):
-  """Episode i's TargetDraw (level 1) and (steps+1, 6) noise, from default_rng([seed, i])."""
+class Inputs(NamedTuple):
+  """What an episode draws: its target, the target estimate's (steps+1, 6) noise and the
+  sensors' and actuators' replay.FlightNormals (used where the config has them)."""
+  draw: initial.TargetDraw
+  noise: np.ndarray
+  flight: replay.FlightNormals
+
+
+def episode_inputs(rp, seed, i, steps, nominal=False, condition=NOMINAL) -> Inputs:
+  """Episode i's Inputs (the draw at level 1), from default_rng([seed, i]) in this order:
+  the draw, the noise, the condition's target change, the flight normals."""
   rng = np.random.default_rng([seed, i])
   draw = rp.draw(rng.random(initial.N_UNIFORMS), level=1.0)
   if nominal:
     draw = rp.nominal(draw.v0, draw.w0)
   noise = rng.standard_normal((steps + 1, 6))
-  return condition.target(draw, rng, rp.nominal_inertia), noise
+  draw = condition.target(draw, rng, rp.nominal_inertia)
+  return Inputs(draw, noise, replay.flight_normals(rng, steps))
 
 
-def qualitative_inputs(rp, seed, steps):
+def qualitative_inputs(rp, seed, steps) -> Inputs:
   """Section III-B's single episode: +v_max, +w_max on every axis, nominal target."""
   ini = rp.cfg.initial
   draw = rp.nominal(np.full(3, ini.v_max), np.full(3, ini.w_max))
   rng = np.random.default_rng([seed, QUALITATIVE_STREAM])
-  return draw, rng.standard_normal((steps + 1, 6))
+  noise = rng.standard_normal((steps + 1, 6))
+  return Inputs(draw, noise, replay.flight_normals(rng, steps))
+
+
+def stacked_flight(inputs) -> replay.FlightNormals:
+  """The FlightNormals of a list of Inputs, with an episode axis."""
+  return rows.stack([x.flight for x in inputs])
 
 
 def block_ranges(n, size=BLOCK):
@@ -118,6 +134,26 @@ def block_policy(policy):
     return np.stack([np.asarray(policy(o), np.float64) for o in obs])
   each.batched = True
   return each
+
+
+def is_stateful(policy) -> bool:
+  """Whether policy carries an episode's state (baseline.FlightBaseline: reset() before each
+  episode)."""
+  return callable(getattr(policy, "reset", None))
+
+
+def lane_policy(policy, n):
+  """policy for a lane of n episodes: (obs (L, 66), lane rows (L,)) -> (L, 20) actions. A
+  stateful policy runs as one fresh copy per episode, each on its own row; any other on the
+  block (block_policy)."""
+  if is_stateful(policy):
+    copies = [copy.deepcopy(policy) for _ in range(n)]
+    for c in copies:
+      c.reset()
+    return lambda obs, rows_: np.stack([np.asarray(copies[i](o), np.float64)
+                                        for i, o in zip(rows_, obs)])
+  block = block_policy(policy)
+  return lambda obs, rows_: block(obs)
 
 
 # --- physics ------------------------------------------------------------------------------
@@ -213,15 +249,20 @@ class Shared:
 
   def __init__(self, rp):
     cfg, idx = rp.cfg, rp.idx
-    self.controls = rows.Block(lambda q, a, w: control.actuator_controls(q, a, w, cfg))
+    # (ctrl, unit wrench, the unit wrench acting, actuator state): replay.controls
+    self.controls = rows.Block(lambda q, a, w, acts: replay.controls(rp, q, a, w, acts))
     self.kinematics = rows.Block(lambda qpos, qvel, com: observe.read_kinematics(
         qpos, qvel, idx, rp.base_com, com))
     self.terms = rows.Block(lambda kin, tau, a, prev, w, n: rewards.reward_terms(
         kin, tau, a, prev, w, n, cfg.reward, rp.system_rate_map))
     self.implausible = rows.Block(lambda qpos, qvel, kin: observe.implausible(
         qpos, qvel, kin, idx, cfg.termination))
-    self.observation = rows.Block(lambda kin, twist, noise, a: observe.sanitize(
-        observe.observation(kin, twist, noise, a, cfg)))
+    # (observation, sensor state): replay.first_observation and next_observation
+    self.first_observation = rows.Block(lambda kin, noise, episode_unit, step_unit: (
+        replay.first_observation(rp, kin, noise, episode_unit, step_unit)))
+    self.next_observation = rows.Block(lambda kin, twist, sensors, noise, step_unit, a: (
+        replay.next_observation(rp, kin, twist, sensors, noise, step_unit, a)))
+    self.first_actuators = rows.per_row(lambda unit: replay.first_actuators(rp, unit))
 
 
 def twist(kin):
@@ -260,23 +301,28 @@ class Lane:
   in the block's Batch and their rows in its records. act(k) prepares step k's physics,
   settle(k) takes its result."""
 
-  def __init__(self, engine, batch, ids, noise, com, policy, rec):
+  def __init__(self, engine, batch, ids, noise, flight, com, policy, rec):
     phys, fn, rp = engine.physics, engine.shared, engine.rp
     self.phys, self.fn, self.rp, self.batch, self.rec = phys, fn, rp, batch, rec
-    self.ids, self.noise, self.com, self.policy = ids, noise, com, policy
+    self.ids, self.noise, self.com = ids, noise, com
     n, self.steps = len(ids), noise.shape[1] - 1
+    self.policy = lane_policy(policy, n)
+    self.sensor_steps = flight.sensor_steps  # (n, steps + 1, sensing.N_STEP_NORMALS)
     qpos, qvel = self._state(ids)
     kin = fn.kinematics(qpos, qvel, com)
     self.prev_action = np.zeros((n, control.N_JOINTS + control.N_WRENCH))
     self.unit_wrench = np.zeros((n, control.N_WRENCH))
     self.base_twist = twist(kin)
-    self.obs = fn.observation(kin, np.zeros((n, 6)), noise[:, 0], self.prev_action)
+    # the sensors' and actuators' states as flown (None where the config has none)
+    self.obs, self.sensors = fn.first_observation(kin, noise[:, 0], flight.sensor_episode,
+                                                  flight.sensor_steps[:, 0])
+    self.actuators = fn.first_actuators(flight.actuators)
     store(rec, ids, 0, state_values(qpos, qvel, kin, self.obs))
     self.done = np.full(n, self.steps)
     self.live = np.arange(n)  # lane-local indices of the running episodes
     self.out = phys.outputs(n)
     self.warned = None  # the last step's verdict of Physics.step
-    self.pending = None  # step k's action, controls, unit wrench and starting rates
+    self.pending = None  # step k's action, controls, wrench state and starting rates
 
   def __len__(self):
     return len(self.ids)
@@ -293,16 +339,17 @@ class Lane:
     """The policy and the controls of step k: the arguments of Physics.step."""
     live = self.live
     qpos, qvel = self._state(self.ids[live])
-    action = np.asarray(self.policy(self.obs[live]), np.float64)
-    ctrl, wrench = self.fn.controls(qpos[:, self.rp.idx.arm_qpos], action,
-                                    self.unit_wrench[live])
-    self.pending = (action, ctrl, wrench, qpos, qvel)
+    action = np.asarray(self.policy(self.obs[live], live), np.float64)
+    ctrl, wrench, applied, actuators = self.fn.controls(
+        qpos[:, self.rp.idx.arm_qpos], action, self.unit_wrench[live],
+        rows.row(self.actuators, live))
+    self.pending = (action, ctrl, wrench, applied, actuators, qpos, qvel)
     return self.batch, self.ids[live], ctrl, self.out
 
   def settle(self, k):
     """Step k's physics done: kinematics, reward, unstable check, observation, records."""
     phys, fn, live = self.phys, self.fn, self.live
-    action, ctrl, wrench, qpos_before, qvel_before = self.pending
+    action, ctrl, wrench, applied, actuators, qpos_before, qvel_before = self.pending
     ids = self.ids[live]
     got = {name: v[:len(live)] for name, v in self.out.items()}
     sim_bad = self.warned
@@ -310,10 +357,11 @@ class Lane:
     kin = fn.kinematics(qpos, qvel, self.com[live])
     tau = got["actuator_force"][:, -1, self.rp.idx.servo_actuators]
     n_col = self._collisions(ids, got, qpos_before)
-    terms = fn.terms(kin, tau, action, self.prev_action[live], wrench, n_col)
+    terms = fn.terms(kin, tau, action, self.prev_action[live], applied, n_col)
     bad = sim_bad | fn.implausible(qpos, qvel, kin)
-    obs = fn.observation(kin, self.base_twist[live], self.noise[live, k + 1],
-                         np.clip(action, -1.0, 1.0))
+    obs, sensors = fn.next_observation(kin, self.base_twist[live], rows.row(self.sensors, live),
+                                       self.noise[live, k + 1], self.sensor_steps[live, k + 1],
+                                       np.clip(action, -1.0, 1.0))
     physical = {"joint_torque": tau, "collisions": n_col,
                 "arm_work": arm_work(qvel_before, got, self.rp.idx, phys.dt),
                 "reward_terms": np.stack([terms[t] for t in rewards.TERMS], axis=-1)}
@@ -329,6 +377,8 @@ class Lane:
       state, kept = {name: v[ok] for name, v in state.items()}, ids[ok]
     store(self.rec, kept, k + 1, state)
     self.obs[live], self.prev_action[live], self.unit_wrench[live] = obs, action, wrench
+    rows.put(self.sensors, live, sensors)
+    rows.put(self.actuators, live, actuators)
     self.base_twist[live] = twist(kin)
     if bad.any():
       self.rec["unstable"][ids[bad], k] = True
@@ -381,9 +431,6 @@ class Engine:
   def __init__(self, cfg, threads=1):
     self.cfg = cfg
     self.rp = replay.Replayer(cfg)
-    if self.rp.sensing or self.rp.actuation:
-      raise ValueError("the episode engine does not model sensing or actuation as flown yet; "
-                       "replay.run_episode does")
     self.physics = Physics(self.rp, threads)
     self.shared = Shared(self.rp)
     # one thread calls the physics, so that numpy runs here meanwhile (threads > 1)
@@ -404,9 +451,10 @@ class Engine:
       return _called(self.physics.step, args)
     return self._caller.submit(self.physics.step, *args)
 
-  def block(self, draws, noise, make_policy, keep=SUMMARY, bar=None):
-    """Episodes of the given draws and (B, T+1, 6) noise: their records with an episode axis
-    (those in keep, plus the scalars of replay.run_episode).
+  def block(self, draws, noise, make_policy, keep=SUMMARY, bar=None, flight=None):
+    """Episodes of the given draws, (B, T+1, 6) noise and FlightNormals with an episode axis
+    (None: replay.zero_flight_normals): their records with an episode axis (those in keep,
+    plus the scalars of replay.run_episode).
 
     make_policy() gives one lane's policy; a list of k of them runs k equal groups of
     consecutive rows, group j under make_policy[j]().
@@ -416,6 +464,8 @@ class Engine:
     n, steps = len(draws), noise.shape[1] - 1
     if noise.shape != (n, steps + 1, 6):
       raise ValueError(f"noise has shape {noise.shape}, expected {(n, steps + 1, 6)}")
+    if flight is None:
+      flight = rows.stack([replay.zero_flight_normals(steps)] * n)
     rp, phys = self.rp, self.physics
     rec = block_records(n, steps, rp.model.nq, rp.model.nv, keep)
     stacked = lambda name: np.stack([np.asarray(getattr(d, name), np.float64) for d in draws])
@@ -427,7 +477,7 @@ class Engine:
     batch = phys.batch(n)
     with replay.quiet_warnings():
       p0, l0, mass = phys.start(batch, draws)
-      lanes = [Lane(self, batch, ix, noise[ix], com[ix], block_policy(make()), rec)
+      lanes = [Lane(self, batch, ix, noise[ix], rows.row(flight, ix), com[ix], make(), rec)
                for make, ix in split]
       advance(lanes, steps, self._submit, bar)
       stable = ~rec["unstable"].any(axis=1)
@@ -486,8 +536,8 @@ def run(engine, make_policy, episodes, seed, steps, nominal=False, condition=NOM
   with own as bar_:
     for ix in block_ranges(episodes, block):
       inputs = [episode_inputs(engine.rp, seed, i, steps, nominal, condition) for i in ix]
-      draws, noise = [d for d, _ in inputs], np.stack([z for _, z in inputs])
-      yield ix, engine.block(draws, noise, make_policy, keep, bar_)
+      draws, noise = [x.draw for x in inputs], np.stack([x.noise for x in inputs])
+      yield ix, engine.block(draws, noise, make_policy, keep, bar_, stacked_flight(inputs))
 
 
 def compare(engine, makers, episodes, seed, steps, nominal=False, condition=NOMINAL,
@@ -496,20 +546,20 @@ def compare(engine, makers, episodes, seed, steps, nominal=False, condition=NOMI
   makers ({name: make_policy}), the same draws for each: {name: arrays}. The policies share
   blocks (rows in groups), so that one's physics runs while another's numpy does."""
   names, k = list(makers), len(makers)
-  rows = {name: ([], []) for name in names}  # summaries, norms
+  table = {name: ([], []) for name in names}  # summaries, norms
   own = progress(k * episodes, steps, show_progress) if bar is None else contextlib.nullcontext(bar)
   with own as bar_:
     for ix in block_ranges(episodes, max(1, block // k)):
-      inputs = [episode_inputs(engine.rp, seed, i, steps, nominal, condition) for i in ix]
-      draws, noise = [d for d, _ in inputs], np.stack([z for _, z in inputs])
-      rec = engine.block(draws * k, np.concatenate([noise] * k), [makers[m] for m in names],
-                         SUMMARY, bar_)
+      inputs = [episode_inputs(engine.rp, seed, i, steps, nominal, condition) for i in ix] * k
+      draws, noise = [x.draw for x in inputs], np.stack([x.noise for x in inputs])
+      rec = engine.block(draws, noise, [makers[m] for m in names], SUMMARY, bar_,
+                         stacked_flight(inputs))
       for j, name in enumerate(names):
         for b in range(j * len(ix), (j + 1) * len(ix)):
           ep = episode(rec, b)
-          rows[name][0].append(summary_row(ep, engine.rp.policy_dt))
-          rows[name][1].append(metrics.residual_norms(ep))
-  return {name: columns(*rows[name]) for name in names}
+          table[name][0].append(summary_row(ep, engine.rp.policy_dt))
+          table[name][1].append(metrics.residual_norms(ep))
+  return {name: columns(*table[name]) for name in names}
 
 
 def protocol(engine, make_policy, episodes, seed, steps, nominal=False, condition=NOMINAL,
@@ -519,6 +569,9 @@ def protocol(engine, make_policy, episodes, seed, steps, nominal=False, conditio
                  block, bar, show_progress)["policy"]
 
 
-def one(engine, draw, noise, policy, keep=EVERYTHING):
-  """A single episode's records (by default every one of replay.run_episode)."""
-  return episode(engine.block([draw], np.asarray(noise)[None], lambda: policy, keep), 0)
+def one(engine, draw, noise, policy, keep=EVERYTHING, flight=None):
+  """A single episode's records (by default every one of replay.run_episode); flight its
+  FlightNormals (None: zeros)."""
+  flight = None if flight is None else rows.stack([flight])
+  return episode(engine.block([draw], np.asarray(noise)[None], lambda: policy, keep,
+                              flight=flight), 0)

@@ -169,8 +169,8 @@ def evaluate(args, s):
     cols = episodes.protocol(engine, lambda: s["policy"], args.episodes, args.seed, steps,
                              args.nominal)
     episodes_wall = time.time() - t0
-    draw, noise = episodes.qualitative_inputs(engine.rp, args.seed, steps)
-    ep = episodes.one(engine, draw, noise, s["policy"])
+    draw, noise, flight = episodes.qualitative_inputs(engine.rp, args.seed, steps)
+    ep = episodes.one(engine, draw, noise, s["policy"], flight=flight)
   report.write_npz(stage / "qualitative.npz", {k: np.asarray(v) for k, v in ep.items()})
   try:
     figs = report.figures(ep, stage)

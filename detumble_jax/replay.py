@@ -228,13 +228,14 @@ def _store_step(rec, k, action, ctrl, tau, work, terms, reward, n_col):
   rec["reward_terms"][k] = [terms[name] for name in rewards.TERMS]
 
 
-def first_observation(rp, kin, noise0, flight):
-  """The reset's observation and the sensor state (None with Table I's exact sensors)."""
-  cfg, zeros = rp.cfg, np.zeros(control.N_JOINTS + control.N_WRENCH)
+def first_observation(rp, kin, noise0, sensor_episode, sensor_step0):
+  """The reset's observation and the sensor state (None with Table I's exact sensors); the
+  arguments after kin are the reset's normals (FlightNormals' for the sensors)."""
+  cfg = rp.cfg
+  zeros = np.zeros(np.shape(noise0)[:-1] + (control.N_JOINTS + control.N_WRENCH,))
   if not rp.sensing:
-    return observe.sanitize(observe.observation(kin, np.zeros(6), noise0, zeros, cfg)), None
-  meas, sensors = sensing.first_measurement(kin, flight.sensor_episode, flight.sensor_steps[0],
-                                            noise0, cfg)
+    return observe.sanitize(observe.observation(kin, np.zeros_like(noise0), noise0, zeros, cfg)), None
+  meas, sensors = sensing.first_measurement(kin, sensor_episode, sensor_step0, noise0, cfg)
   return observe.sanitize(observe.measured_observation(meas, zeros, cfg)), sensors
 
 
@@ -247,13 +248,13 @@ def next_observation(rp, kin, base_twist, sensors, noise_k, step_normals, a):
   return observe.sanitize(observe.measured_observation(meas, a, cfg)), sensors
 
 
-def first_actuators(rp, flight):
-  """(the episode's actuation.ActuatorDraw, its empty delay line), or None with the
-  continuous, exact, immediate wrench."""
+def first_actuators(rp, actuator_normals):
+  """(the episode's actuation.ActuatorDraw, its empty delay line) from its FlightNormals'
+  actuator normals, or None with the continuous, exact, immediate wrench."""
   if not rp.actuation:
     return None
   delay = np.zeros((rp.cfg.actuation.wrench_delay_steps, control.N_WRENCH))
-  return actuation.actuator_draw(flight.actuators, rp.cfg), delay
+  return actuation.actuator_draw(actuator_normals, rp.cfg), delay
 
 
 def controls(rp, q, action, unit_wrench, actuators):
@@ -279,8 +280,9 @@ def _loop(rp, draw, policy, noise, flight, steps, rec):
   prev_action = np.zeros(control.N_JOINTS + control.N_WRENCH)
   unit_wrench = np.zeros(control.N_WRENCH)
   base_twist = np.concatenate([kin.v_base, kin.w_base])
-  obs, sensors = first_observation(rp, kin, noise[0], flight)
-  actuators = first_actuators(rp, flight)
+  obs, sensors = first_observation(rp, kin, noise[0], flight.sensor_episode,
+                                   flight.sensor_steps[0])
+  actuators = first_actuators(rp, flight.actuators)
   _store_state(rec, 0, d, kin, obs)
   for k in range(steps):
     action = np.asarray(policy(obs), np.float64)
@@ -323,6 +325,8 @@ def run_episode(rp, draw, policy, noise, steps=None, flight=None):
   if noise.shape != (steps + 1, 6):
     raise ValueError(f"noise has shape {noise.shape}, expected {(steps + 1, 6)}")
   flight = zero_flight_normals(steps) if flight is None else flight
+  if callable(getattr(policy, "reset", None)):  # a stateful policy: a fresh episode
+    policy.reset()
   m, d = rp.model, rp.data
   rec = records(steps, m.nq, m.nv)
   with quiet_warnings(), target_params(rp, draw):

@@ -7,8 +7,8 @@ episodes, by comparing the whole-block call with the per-episode one, and keeps 
 answer: results are the per-episode ones either way.
 
 Every positional argument of a mapped function has the episode axis first; a NamedTuple
-(observe.Kinematics) has it in each field. Results may be arrays, scalars, NamedTuples,
-tuples or dicts of them.
+(observe.Kinematics) has it in each field; None (a state a config does not have) stays None.
+Results may be arrays, scalars, None, NamedTuples, tuples or dicts of them.
 """
 
 import numpy as np
@@ -33,7 +33,9 @@ def count(args) -> int:
 
 
 def row(x, i):
-  """Episode i of an argument."""
+  """Episode i (or the episodes of an index array) of an argument."""
+  if x is None:
+    return None
   if _is_tuple(x):
     return _like(x, (row(f, i) for f in x))
   return x[i]
@@ -42,11 +44,24 @@ def row(x, i):
 def stack(results):
   """Per-episode results -> one result with the episode axis first."""
   first = results[0]
+  if first is None:
+    return None
   if isinstance(first, dict):
     return {k: stack([r[k] for r in results]) for k in first}
   if _is_tuple(first):
     return _like(first, (stack([r[j] for r in results]) for j in range(len(first))))
   return np.stack([np.asarray(r) for r in results])
+
+
+def put(x, i, values) -> None:
+  """Writes values into the episodes i of x in place (the inverse of row(x, i))."""
+  if x is None:
+    return
+  if _is_tuple(x):
+    for f, v in zip(x, values):
+      put(f, i, v)
+    return
+  x[i] = values
 
 
 def per_row(fn):
@@ -58,6 +73,8 @@ def per_row(fn):
 
 def same(a, b) -> bool:
   """Equal structure and shapes, and values within float64 round-off."""
+  if a is None or b is None:
+    return a is None and b is None
   if isinstance(a, dict):
     return isinstance(b, dict) and a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
   if _is_tuple(a):

@@ -145,6 +145,11 @@ class Paced:
     """The next show() starts a new real-time clock."""
     self.due = None
 
+  def reset(self):
+    """A new episode: the wrapped policy's reset() where it keeps a state."""
+    if callable(getattr(self.policy, "reset", None)):
+      self.policy.reset()
+
   def __call__(self, obs):
     self.show()
     return self.policy(obs)
@@ -165,9 +170,9 @@ def replay_live(rp, pol, handle, args, steps):
   from detumble_jax import episodes, replay  # pylint: disable=import-outside-toplevel
   paced = Paced(pol, handle, rp.policy_dt)
   for i in range(args.episodes):
-    draw, noise = episodes.episode_inputs(rp, args.seed, i, steps, nominal=False)
+    draw, noise, flight = episodes.episode_inputs(rp, args.seed, i, steps, nominal=False)
     try:
-      ep = replay.run_episode(rp, draw, paced, noise, steps)
+      ep = replay.run_episode(rp, draw, paced, noise, steps, flight)
       paced.show()  # the last state
     except ViewerClosed:
       return i

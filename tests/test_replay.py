@@ -272,6 +272,10 @@ ENGINE_STEPS = 50
 # residuals over 750.
 OPEN_LOOP_RTOL = 1e-14
 CLOSED_LOOP_RTOL = 2e-4
+# The float64 baseline in closed loop, sensors and actuators as flown: a block's array
+# functions round differently from one episode's (1e-16), and the filter, the encoders' and
+# the valves' rounding carry it on: measured 8e-13 of an array's largest value over 60 steps.
+FLIGHT_RTOL = 1e-10
 RESIDUAL_RTOL = 1e-3
 
 
@@ -320,12 +324,36 @@ def test_engine_matches_run_episode_with_the_shipped_policy(shipped):
                                show_progress=False)
   assert list(ix) == list(range(n))
   for i in range(n):
-    draw, noise = episodes.episode_inputs(rp, 0, i, ENGINE_STEPS)
+    draw, noise, _ = episodes.episode_inputs(rp, 0, i, ENGINE_STEPS)
     want = replay.run_episode(rp, draw, pol, noise, ENGINE_STEPS)
     got = episodes.episode(rec, i)
     assert_records_close(got, want, CLOSED_LOOP_RTOL, f"episode {i}: ")
     np.testing.assert_allclose(metrics_final(got), metrics_final(want), rtol=RESIDUAL_RTOL)
     assert not got["unstable"].any()
+
+
+def test_engine_matches_run_episode_with_sensing_and_actuation_as_flown():
+  """Everything as flown (tactical IMU): the protocol's episodes 0..3 under the baseline, whose
+  Kalman filter keeps a state per episode, stepped as one block of two lanes, against
+  run_episode one episode at a time on the same Inputs (draw, noise, flight normals)."""
+  from ml_collections import config_dict  # pylint: disable=import-outside-toplevel
+  from detumble_jax import policy as policy_lib  # pylint: disable=import-outside-toplevel
+  cfg = config_lib.with_flight_actuation(config_lib.with_flight_sensing(config_lib.default_config()))
+  rp = replay.Replayer(cfg)
+  make = lambda: policy_lib.make_policy("baseline", config_dict.FrozenConfigDict(cfg), rp.model)
+  assert episodes.is_stateful(make())
+  n = 4
+  with episodes.Engine(cfg, threads=2) as engine:
+    (_, rec), = episodes.run(engine, make, n, 0, ENGINE_STEPS, keep=episodes.EVERYTHING,
+                             show_progress=False)
+  for i in range(n):
+    inputs = episodes.episode_inputs(rp, 0, i, ENGINE_STEPS)
+    want = replay.run_episode(rp, inputs.draw, make(), inputs.noise, ENGINE_STEPS,
+                              inputs.flight)
+    assert_records_close(episodes.episode(rec, i), want, FLIGHT_RTOL, f"episode {i}: ")
+  # the flight normals acted: episode 0 without them is another episode
+  exact = replay.run_episode(rp, inputs.draw, make(), inputs.noise, ENGINE_STEPS)
+  assert np.abs(exact["obs"] - want["obs"]).max() > 1e-3
 
 
 def metrics_final(ep):

@@ -78,3 +78,16 @@ def test_conditions_are_chosen_by_name_in_suite_order():
     robustness.chosen(suite, ["rates_x2"])
   assert eval_lib.main(["--suite", "flight", "--conditions", "moon", "--episodes", "1"]) == 2
   assert eval_lib.main(["--conditions", "encoders"]) == 2
+
+
+def test_flight_suite_runs_end_to_end(tmp_path):
+  """Two flight conditions, every policy (the baseline with its filter under flight_all)."""
+  out = tmp_path / "flight"
+  argv = ["--suite", "flight", "--conditions", "flight_all", "table_i", "--episodes", "2",
+          "--steps", "5", "--workers", "1", "--out", str(out)]
+  assert eval_lib.main(argv) == 0
+  res = json.loads((out / "robustness.json").read_text())
+  assert res["suite"] == "flight" and res["conditions"] == ["table_i", "flight_all"]
+  for name in res["conditions"]:
+    for kind in robustness.POLICIES:
+      assert np.isfinite(res["results"][name][kind]["residuals"]["v_deb"]["mean"])

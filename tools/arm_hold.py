@@ -61,8 +61,8 @@ def prev_action_loop(policy, obs, iterations=200):
 def final_observation(engine, policy, seed):
   """The observation after the last step of the protocol's first episode under policy."""
   rp = engine.rp
-  draw, noise = episodes.episode_inputs(rp, seed, 0, rp.cfg.timing.episode_steps)
-  return episodes.one(engine, draw, noise, policy, keep=("obs",))["obs"][-1]
+  draw, noise, flight = episodes.episode_inputs(rp, seed, 0, rp.cfg.timing.episode_steps)
+  return episodes.one(engine, draw, noise, policy, keep=("obs",), flight=flight)["obs"][-1]
 
 
 KEEP = ("v_deb", "w_deb", "v_base", "w_base", "reward", "reward_terms")

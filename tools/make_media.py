@@ -72,8 +72,8 @@ def main(argv=None) -> int:
   mlp = checkpoints.load_policy(ckpt)
   rp = replay.Replayer(cfg)
   steps = cfg.timing.episode_steps
-  draw, noise = episodes.qualitative_inputs(rp, 0, steps)
-  ep = replay.run_episode(rp, draw, mlp, noise, steps)
+  draw, noise, flight = episodes.qualitative_inputs(rp, 0, steps)
+  ep = replay.run_episode(rp, draw, mlp, noise, steps, flight)
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
   try:

@@ -9,7 +9,6 @@ import os
 import pathlib
 import shutil
 
-from brax.training.acme import running_statistics
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -43,8 +42,11 @@ def params_to_tree(params):
 
 def tree_to_params(tree):
   """The inverse of params_to_tree, as Brax's restore_params expects."""
-  import jax.numpy as jp  # pylint: disable=import-outside-toplevel
+  # here, not at the top: Brax (and MJX under it) takes ~6 s to import, and load_policy
+  # (the evaluator's path) needs neither
   from brax.training import types  # pylint: disable=import-outside-toplevel
+  from brax.training.acme import running_statistics  # pylint: disable=import-outside-toplevel
+  import jax.numpy as jp  # pylint: disable=import-outside-toplevel
   n = tree["normalizer"]
   count = types.UInt64(hi=jp.asarray(n["count_hi"], jp.uint32), lo=jp.asarray(n["count_lo"], jp.uint32))
   norm = running_statistics.RunningStatisticsState(

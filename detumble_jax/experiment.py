@@ -77,6 +77,10 @@ KINDS = {
 OPTIONAL = ("ppo.learning_rate_schedule_min_lr", "ppo.learning_rate_schedule_max_lr",
             "run.log_training_metrics")
 SECTIONS = ("env", "network", "ppo", "run")
+# ppo.learning_rate_schedule's values, those of Brax's ppo optimizer.LRSchedule (a test checks
+# them): named here so that checking a config (the evaluator's first step) imports no Brax,
+# which takes ~5 s
+LR_SCHEDULES = ("NONE", "ADAPTIVE_KL")
 
 
 def check_structure(d) -> None:
@@ -114,13 +118,7 @@ def check_values(cfg: config_dict.ConfigDict) -> None:
   # the NumPy policy (eval) must run what PPO trained
   _one_of("network.activation", net.activation, sorted(policy.ACTIVATIONS))
   _one_of("network.distribution", net.distribution, policy.DISTRIBUTIONS)
-  _one_of("ppo.learning_rate_schedule", p.learning_rate_schedule, (None, *lr_schedules()))
-
-
-def lr_schedules() -> tuple:
-  """The learning_rate_schedule values Brax's ppo.train accepts (its LRSchedule values)."""
-  from brax.training.agents.ppo import optimizer  # pylint: disable=import-outside-toplevel
-  return tuple(s.value for s in optimizer.LRSchedule)
+  _one_of("ppo.learning_rate_schedule", p.learning_rate_schedule, (None, *LR_SCHEDULES))
 
 
 def _one_of(name, value, known):

@@ -150,6 +150,11 @@ def test_activations_are_the_numpy_policys_and_jaxs():
   assert all(callable(getattr(jax.nn, name, None)) for name in policy.ACTIVATIONS)
 
 
+def test_learning_rate_schedules_are_brax_ppos():
+  from brax.training.agents.ppo import optimizer  # pylint: disable=import-outside-toplevel
+  assert experiment.LR_SCHEDULES == tuple(s.value for s in optimizer.LRSchedule)
+
+
 # --- 7: config files' structure and types ----------------------------------------------------
 def _smoke_dict():
   return json.loads(experiment.to_json(registry.load("smoke")))

@@ -9,8 +9,8 @@ A block's episodes advance one policy step at a time, all together:
                  contacts of the collision count);
   the rest       the shared array functions (control.actuator_controls,
                  observe.read_kinematics / observation / implausible, rewards.reward_terms)
-                 on (B, ...) arrays: one call per block where they broadcast over the
-                 leading axis, else one per episode (rows.Block).
+                 on (B, ...) arrays, one call per lane: they broadcast over the leading
+                 axis (rows.Block checks, and calls one that does not once per episode).
 A block is split in two lanes: while one lane's physics runs in C, the other's numpy runs.
 
 Per episode this is replay.run_episode (the reference: one episode in one MjData), with the

@@ -1,10 +1,10 @@
-"""One-episode array functions applied to a block of episodes (a leading episode axis).
+"""Array functions of one episode applied to a block of episodes (a leading episode axis).
 
-The shared functions of observe, control and rewards are written for one episode. Where
-one also broadcasts over a leading axis, a block of episodes is one call; where it does
-not, it runs once per episode. `Block` finds out which on its first call of two or more
-episodes, by comparing the whole-block call with the per-episode one, and keeps the
-answer: results are the per-episode ones either way.
+The shared functions of observe, control and rewards broadcast over leading axes
+(arrays.py), so a block of episodes is one call. `Block` checks that on its first call of
+two or more episodes, by comparing the whole-block call with the per-episode one, and keeps
+the answer: a function that does not broadcast runs once per episode, so results are the
+per-episode ones either way.
 
 Every positional argument of a mapped function has the episode axis first; a NamedTuple
 (observe.Kinematics) has it in each field. Results may be arrays, scalars, NamedTuples,

@@ -133,6 +133,16 @@ def test_numpy_and_jax_forms_agree(env, params):
     np.testing.assert_allclose(np.asarray(jax_policy(obs)), ours, atol=1e-5, rtol=0)
 
 
+def test_numpy_baseline_takes_a_block_of_observations(env, params):
+  """(B, 66) -> (B, 20) in one call, as one observation at a time (batched, for the engine)."""
+  numpy_policy = baseline.make_baseline(env.config, env.mj_model)
+  assert numpy_policy.batched
+  for scale in (1.0, 30.0):
+    obs = encoded(random_observations(params, 64, scale), env.config)
+    np.testing.assert_allclose(numpy_policy(obs), np.stack([numpy_policy(o) for o in obs]),
+                               rtol=0, atol=1e-12)
+
+
 def test_saturation_keeps_direction():
   x = np.array([3.0, -12.0, 6.0])
   y = baseline.saturate(x, 10.0)
@@ -219,6 +229,20 @@ def test_pulse_floor_and_filter_inversion():
   # F = 0.2 a + 0.8 F_prev reaches 0.25 from 0.1 with a = (0.25 - 0.08) / 0.2 = 0.85
   np.testing.assert_allclose(baseline.invert_filter(np.array([0.25, 0.0]), np.array([0.1, 1.0]),
                                                     0.2), [0.85, -1.0])
+
+
+def test_flight_step_takes_a_block_of_episodes(env, flight_cfg, params):
+  """flight_baseline_step on a block of observations and filter states (a leading axis)
+  gives each episode's own step."""
+  from detumble_jax import rows  # pylint: disable=import-outside-toplevel
+  fp = baseline.filter_params(flight_cfg, params)
+  step = lambda o, s: baseline.flight_baseline_step(o, s, params, fp, flight_cfg)
+  obs = random_observations(params, 8, 1.0, seed=4).astype(np.float64)
+  states = [baseline.filter_init(fp, flight_cfg)]
+  for o in obs[:3]:  # states with momentum, covariance, wrench and delay line of their own
+    states.append(step(o, states[-1])[1])
+  block = rows.stack([states[i % len(states)] for i in range(len(obs))])
+  assert rows.same(step(obs, block), rows.per_row(step)(obs, block))
 
 
 def test_flight_numpy_and_jax_forms_agree(env, flight_cfg, params):

@@ -378,6 +378,17 @@ def test_engine_counts_the_pairs_in_penetration_as_run_episode(rp_paper):
   assert sum(counted) > 50  # the states do collide
 
 
+def test_engine_calls_each_shared_function_once_per_lane(rp_paper):
+  """The env step's array functions broadcast over the episode axis: rows.Block runs each
+  on whole lanes, not once per episode."""
+  with episodes.Engine(rp_paper.cfg) as engine:
+    draws = [rp_paper.draw(np.random.default_rng(s).random(initial.N_UNIFORMS)) for s in range(4)]
+    engine.block(draws, np.zeros((4, 6, 6)), ZeroPolicy)
+    shared = vars(engine.shared)
+  assert shared and all(fn.broadcasts for fn in shared.values()), \
+      {name: fn.broadcasts for name, fn in shared.items()}
+
+
 def test_block_runs_a_function_on_the_block_only_where_it_broadcasts():
   """rows.Block: the per-episode results either way; the whole block once it agrees."""
   x = np.random.default_rng(0).normal(size=(5, 3))

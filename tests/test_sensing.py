@@ -289,6 +289,37 @@ def test_flight_env_runs_finite():
   assert not np.allclose(state.info["actuators"].force_rotation, np.eye(3))
 
 
+def test_sensors_and_actuators_take_a_block_of_episodes():
+  """Each function on a block of episodes (a leading axis) gives its per-episode results."""
+  from detumble_jax import rows  # pylint: disable=import-outside-toplevel
+  cfg, rng, n = flight_config(), np.random.default_rng(0), 5
+  rot = np.stack([actuation.rotation_matrix(r) for r in rng.normal(size=(n, 3))])
+  kin = Kinematics(*(rng.normal(size=(n, k)) for k in (3, 3, 3, 3, 14, 14)), rot)
+  normals = lambda k: rng.normal(size=(n, k))
+  first = lambda k, e, s, t: sensing.first_measurement(k, e, s, t, cfg)
+  measure = lambda k, st, s, t: sensing.measure(k, st, s, t, cfg)
+  args = (kin, normals(sensing.N_EPISODE_NORMALS), normals(sensing.N_STEP_NORMALS), normals(6))
+  _, state = first(*args)
+  meas, _ = measure(kin, state, normals(sensing.N_STEP_NORMALS), normals(6))
+  draw = actuation.actuator_draw(normals(actuation.N_EPISODE_NORMALS), cfg)
+  delay = rng.uniform(-1, 1, (n, cfg.actuation.wrench_delay_steps, 6))
+  cases = {
+      "first_measurement": (first, args),
+      "measure": (measure, (kin, state, normals(sensing.N_STEP_NORMALS), normals(6))),
+      "measured_observation": (lambda m, a: observe.measured_observation(m, a, cfg),
+                               (meas, rng.uniform(-1, 1, (n, 20)))),
+      "actuator_draw": (lambda u: actuation.actuator_draw(u, cfg),
+                        (normals(actuation.N_EPISODE_NORMALS),)),
+      "flight_actuator_controls": (
+          lambda q, a, w, d, dr: control.flight_actuator_controls(q, a, w, d, dr, cfg),
+          (normals(14), rng.uniform(-1.5, 1.5, (n, 20)), rng.uniform(-1, 1, (n, 6)), delay,
+           draw)),
+  }
+  assert cfg.actuation.wrench_delay_steps > 0 and cfg.sensing.target_latency_steps > 0
+  for name, (fn, fn_args) in cases.items():
+    assert rows.same(fn(*fn_args), rows.per_row(fn)(*fn_args)), name
+
+
 def test_cpu_replayer_refuses_flight_configs_it_does_not_model():
   """Until the replayer models them, a flight config is one clear error, never a silent replay."""
   import pytest  # pylint: disable=import-outside-toplevel

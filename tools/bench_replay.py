@@ -5,7 +5,8 @@ floor, and the wall time of the evaluator's two commands.
                                [--eval-episodes 1000] [--suite-episodes 100] [--out bench/]
 
 In one process, on the shipped policy's protocol episodes (default_rng([0, i]), 15 s each):
-  reference  episodes 0..R-1 through replay.run_episode, one at a time;
+  reference  episodes 0..R-1 through replay.run_episode, one at a time, half of them before
+             the engine and half after (the machine's speed drifts);
   engine     episodes 0..N-1 through episodes.Engine (one block, --workers physics threads);
   floor      the engine's episodes again in mujoco.batch alone: their recorded controls, one
              call per policy step on all of them, no Python between the calls;
@@ -76,14 +77,14 @@ def mj_step_us(rp, draw, n=2000) -> float:
     return (time.perf_counter() - t) / n * 1e6
 
 
-def reference(rp, pol, episodes, steps) -> float:
-  """Seconds per episode of replay.run_episode on the protocol's episodes 0..episodes-1."""
+def reference(rp, pol, ix, steps) -> float:
+  """Seconds per episode of replay.run_episode on the protocol's episodes ix."""
   from detumble_jax import episodes as episodes_lib, replay  # pylint: disable=import-outside-toplevel
-  inputs = [episodes_lib.episode_inputs(rp, 0, i, steps) for i in range(episodes)]
+  inputs = [episodes_lib.episode_inputs(rp, 0, i, steps) for i in ix]
   t = time.perf_counter()
   for draw, noise in inputs:
     replay.run_episode(rp, draw, pol, noise, steps)
-  return (time.perf_counter() - t) / episodes
+  return (time.perf_counter() - t) / len(ix)
 
 
 class ControlLog:
@@ -158,6 +159,8 @@ def main(argv=None) -> int:
   p.add_argument("--out", default="bench")
   p.add_argument("--tag", default="", help="suffix of the JSON file name (a variant's name)")
   args = p.parse_args(argv)
+  if args.ref_episodes < 2 or args.episodes < 1:
+    p.error("--ref-episodes must be >= 2 (half before the engine, half after), --episodes >= 1")
   from detumble_jax import replay  # pylint: disable=import-outside-toplevel
   import mujoco  # pylint: disable=import-outside-toplevel
   cfg, pol = shipped()
@@ -169,10 +172,15 @@ def main(argv=None) -> int:
             "mujoco": mujoco.__version__, "numpy": np.__version__, "workers": args.workers,
             "steps": steps, "load_average_start": list(os.getloadavg())}
   result["mj_step_us"] = mj_step_us(rp, episodes_lib.episode_inputs(rp, 0, 0, steps)[0])
-  result["reference_episodes"] = args.ref_episodes
-  result["reference_s_per_episode"] = reference(rp, pol, args.ref_episodes, steps)
+  half = args.ref_episodes // 2
+  before = reference(rp, pol, range(half), steps)
   wall, eng, draws, ctrl = engine(cfg, pol, args.episodes, steps, args.workers)
+  after = reference(rp, pol, range(half, args.ref_episodes), steps)
   with eng:
+    result["reference_episodes"] = args.ref_episodes
+    result["reference_s_per_episode_before_after"] = [before, after]
+    result["reference_s_per_episode"] = (half * before + (args.ref_episodes - half) * after) \
+        / args.ref_episodes
     result["engine_episodes"] = args.episodes
     result["engine_s_per_episode"] = wall
     result["ratio"] = result["reference_s_per_episode"] / wall

@@ -10,9 +10,11 @@ In one process, on the shipped policy's protocol episodes (default_rng([0, i]), 
   engine     episodes 0..N-1 through episodes.Engine (one block, --workers physics threads);
   floor      the engine's episodes again in mujoco.batch alone: their recorded controls, one
              call per policy step on all of them, no Python between the calls;
-seconds per episode each, and the ratio reference / engine. Then the commands
-`python -m detumble_jax.eval --episodes E` and `... --suite robustness --episodes S` run as
-subprocesses, their results into a temporary directory, timed wall to wall (0 skips one).
+seconds per episode each (wall, and CPU of all threads), and the ratio reference / engine
+(wall). Then the commands `python -m detumble_jax.eval --episodes E` and `... --suite
+robustness --episodes S` run as subprocesses, their results into a temporary directory,
+timed wall to wall and in CPU seconds (0 skips one). On a machine shared with other work
+the CPU times are the steadier figures.
 Writes bench/CPU-<model>-<cores>core-<date>-replay[-tag].json.
 """
 
@@ -26,6 +28,7 @@ import argparse
 import datetime
 import json
 import pathlib
+import resource
 import subprocess
 import sys
 import tempfile
@@ -100,29 +103,29 @@ class ControlLog:
 
 
 def engine(cfg, pol, episodes, steps, workers):
-  """(seconds per episode of episodes.Engine on the protocol's episodes 0..episodes-1 in one
-  block, the engine, the draws, their controls)."""
+  """(wall and CPU seconds per episode of episodes.Engine on the protocol's episodes
+  0..episodes-1 in one block, the engine, the draws, their controls)."""
   from detumble_jax import episodes as episodes_lib  # pylint: disable=import-outside-toplevel
   eng = episodes_lib.Engine(cfg, workers)
   rp = eng.rp
   draws = [episodes_lib.episode_inputs(rp, 0, i, steps)[0] for i in range(episodes)]
   log = ControlLog(eng.physics.step, episodes, steps, rp.model.nu)
   eng.physics.step = log
-  t = time.perf_counter()
+  t, cpu = time.perf_counter(), time.process_time()
   for _ in episodes_lib.run(eng, lambda: pol, episodes, 0, steps, block=episodes,
                             show_progress=False):
     pass
-  wall = (time.perf_counter() - t) / episodes
+  wall, cpu = (time.perf_counter() - t) / episodes, (time.process_time() - cpu) / episodes
   eng.physics.step = log.step
   done = np.maximum(log.count, 1)  # an episode stopped early holds its last controls
   for b in range(episodes):
     log.ctrl[b, done[b]:] = log.ctrl[b, done[b] - 1]
-  return wall, eng, draws, log.ctrl
+  return (wall, cpu), eng, draws, log.ctrl
 
 
-def physics_floor(eng, draws, ctrl) -> float:
-  """Seconds per episode of the draws' substeps under ctrl (n, steps, nu) in mujoco.batch:
-  one call of all simulations per policy step, on the engine's threads."""
+def physics_floor(eng, draws, ctrl):
+  """(wall, CPU) seconds per episode of the draws' substeps under ctrl (n, steps, nu) in
+  mujoco.batch: one call of all simulations per policy step, on the engine's threads."""
   from detumble_jax import replay  # pylint: disable=import-outside-toplevel
   phys, n = eng.physics, len(draws)
   batch = phys.batch(n)
@@ -130,21 +133,25 @@ def physics_floor(eng, draws, ctrl) -> float:
   with replay.quiet_warnings():
     phys.start(batch, draws)
     ids = np.arange(n)
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     for k in range(ctrl.shape[1]):
       phys.step(batch, ids, ctrl[:, k], out)
-    return (time.perf_counter() - t) / n
+    return (time.perf_counter() - t) / n, (time.process_time() - cpu) / n
 
 
-def timed_command(args) -> float:
-  """Wall seconds of `python -m detumble_jax.eval ARGS` (RuntimeError if it fails)."""
+def timed_command(args):
+  """(wall seconds, CPU seconds of all its threads) of `python -m detumble_jax.eval ARGS`
+  (RuntimeError if it fails). On a loaded machine the CPU time is the steadier figure."""
+  before = resource.getrusage(resource.RUSAGE_CHILDREN)
   t = time.perf_counter()
   run = subprocess.run([sys.executable, "-m", "detumble_jax.eval", *args], cwd=ROOT,
                        capture_output=True, text=True, check=False)
   wall = time.perf_counter() - t
+  after = resource.getrusage(resource.RUSAGE_CHILDREN)
   if run.returncode != 0:
     raise RuntimeError(f"eval {' '.join(args)} failed:\n{run.stderr[-2000:]}")
-  return wall
+  cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+  return wall, cpu
 
 
 def main(argv=None) -> int:
@@ -174,7 +181,7 @@ def main(argv=None) -> int:
   result["mj_step_us"] = mj_step_us(rp, episodes_lib.episode_inputs(rp, 0, 0, steps)[0])
   half = args.ref_episodes // 2
   before = reference(rp, pol, range(half), steps)
-  wall, eng, draws, ctrl = engine(cfg, pol, args.episodes, steps, args.workers)
+  (wall, cpu), eng, draws, ctrl = engine(cfg, pol, args.episodes, steps, args.workers)
   after = reference(rp, pol, range(half, args.ref_episodes), steps)
   with eng:
     result["reference_episodes"] = args.ref_episodes
@@ -182,21 +189,22 @@ def main(argv=None) -> int:
     result["reference_s_per_episode"] = (half * before + (args.ref_episodes - half) * after) \
         / args.ref_episodes
     result["engine_episodes"] = args.episodes
-    result["engine_s_per_episode"] = wall
+    result["engine_s_per_episode"], result["engine_cpu_s_per_episode"] = wall, cpu
     result["ratio"] = result["reference_s_per_episode"] / wall
-    result["physics_floor_s_per_episode"] = physics_floor(eng, draws, ctrl)
+    (result["physics_floor_s_per_episode"],
+     result["physics_floor_cpu_s_per_episode"]) = physics_floor(eng, draws, ctrl)
   print(json.dumps(result), flush=True)
   with tempfile.TemporaryDirectory() as tmp:
     if args.eval_episodes:
       result["eval_episodes"] = args.eval_episodes
-      result["eval_wall_s"] = timed_command(["--episodes", str(args.eval_episodes),
-                                             "--out", f"{tmp}/eval"])
+      result["eval_wall_s"], result["eval_cpu_s"] = timed_command(
+          ["--episodes", str(args.eval_episodes), "--out", f"{tmp}/eval"])
       summary = json.loads(pathlib.Path(f"{tmp}/eval/eval.json").read_text())
       result["eval_episodes_wall_s"] = summary["episodes_wall_s"]
     if args.suite_episodes:
       result["suite_episodes_per_run"] = args.suite_episodes
-      result["suite_wall_s"] = timed_command(["--suite", "robustness", "--episodes",
-                                              str(args.suite_episodes), "--out", f"{tmp}/suite"])
+      result["suite_wall_s"], result["suite_cpu_s"] = timed_command(
+          ["--suite", "robustness", "--episodes", str(args.suite_episodes), "--out", f"{tmp}/suite"])
   result["load_average_end"] = list(os.getloadavg())
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)

@@ -262,7 +262,7 @@ class Shared:
         replay.first_observation(rp, kin, noise, episode_unit, step_unit)))
     self.next_observation = rows.Block(lambda kin, twist, sensors, noise, step_unit, a: (
         replay.next_observation(rp, kin, twist, sensors, noise, step_unit, a)))
-    self.first_actuators = rows.per_row(lambda unit: replay.first_actuators(rp, unit))
+    self.first_actuators = rows.Block(lambda unit: replay.first_actuators(rp, unit))
 
 
 def twist(kin):

@@ -253,7 +253,8 @@ def first_actuators(rp, actuator_normals):
   actuator normals, or None with the continuous, exact, immediate wrench."""
   if not rp.actuation:
     return None
-  delay = np.zeros((rp.cfg.actuation.wrench_delay_steps, control.N_WRENCH))
+  lead = np.shape(actuator_normals)[:-1]  # () for one episode, (B,) for a block
+  delay = np.zeros(lead + (rp.cfg.actuation.wrench_delay_steps, control.N_WRENCH))
   return actuation.actuator_draw(actuator_normals, rp.cfg), delay
 
 

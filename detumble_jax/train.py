@@ -2,10 +2,14 @@
 
   python -m detumble_jax.train --exp paper [--out DIR] [--seed S] [--resume RUN_DIR]
                                [--set key=value ...]
+                               [--coordinator HOST:PORT --num-processes N --process-id I]
 
 One process owns a run directory at a time (rundir.locked). Everything that can be checked
-(the config, the scene, on --resume the checkpoint's network) is checked before anything is
-written. --resume continues from the newest checkpoint that restores with finite parameters.
+(the config, the scene, the split of the envs over the devices, on --resume the checkpoint's
+network) is checked before anything is written. --resume continues from the newest checkpoint
+that restores with finite parameters. Brax's PPO shards the envs over every local device;
+with the distributed flags (detumble_jax.distributed) over several processes, of which
+process 0 alone reads and writes the run directory.
 """
 
 import argparse
@@ -54,6 +58,14 @@ def parse_args(argv):
   p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                  help="override a config value by dotted name, e.g. ppo.learning_rate=1e-3")
   p.add_argument("--quiet", action="store_true", help="no progress lines")
+  p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                 help="several processes: process 0's address and a free port "
+                      "(default $JAX_COORDINATOR_ADDRESS)")
+  p.add_argument("--num-processes", type=int, default=None, metavar="N",
+                 help="several processes: how many (default $JAX_NUM_PROCESSES)")
+  p.add_argument("--process-id", type=int, default=None, metavar="I",
+                 help="several processes: this one's id, 0 to N-1; 0 writes the run "
+                      "(default $JAX_PROCESS_ID)")
   return p.parse_args(argv)
 
 
@@ -256,6 +268,24 @@ class Recorder:
     return row
 
 
+class NoRecorder:
+  """The callbacks of the processes after the first, which record nothing.
+
+  Brax calls policy_params_fn on every process at the start (and progress_fn for logged
+  training episodes); after each epoch, both on process 0 only (ppo.train: process_id != 0
+  skips them). Neither holds a collective, so skipping them holds no process up.
+  """
+
+  def save(self, *args):
+    """policy_params_fn: nothing."""
+
+  def progress(self, *args):
+    """progress_fn: nothing."""
+
+  def close(self):
+    """Nothing to close."""
+
+
 def evaluation_score(evaluated) -> float:
   """The paper ratio of an evaluation's mean final residuals; inf (a failure) when any
   episode was unstable or a residual is missing or non-finite.
@@ -371,9 +401,37 @@ def eval_env_config(cfg):
   return c
 
 
-def run(args) -> pathlib.Path:
-  """Builds the config, trains with Brax PPO and returns the run directory."""
-  return resume(args) if args.resume else start(args)
+def run(args):
+  """Builds the config, trains with Brax PPO and returns the run directory.
+
+  On several processes, process 0 does all of it and tells the others what to train (or that
+  there is nothing); they train it, write nothing and return None.
+  """
+  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
+  with distributed.mjx_on_this_process(), distributed.checkpoints_on_this_process():
+    return follow() if distributed.process_index() != 0 else lead(args)
+
+
+def lead(args) -> pathlib.Path:
+  """Process 0 (or the only one): starts or resumes the run, and tells the other processes
+  when it will not train (refused, or complete); run_dir."""
+  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
+  try:
+    run_dir = resume(args) if args.resume else start(args)
+  except BaseException:
+    distributed.send_stop(refused=True)  # no-op once the plan went: then they are training
+    raise
+  distributed.send_stop(refused=False)
+  return run_dir
+
+
+def follow() -> None:
+  """A process after the first: trains process 0's plan, writing nothing (Stop if none came)."""
+  from detumble_jax import distributed, experiment  # pylint: disable=import-outside-toplevel
+  plan = distributed.receive_plan()
+  cfg = experiment.from_dict(json.loads(plan.config))
+  train_with_brax(cfg, None, plan.done_before, plan.remaining, plan.restore, True,
+                  ppo_train_args(cfg), None)
 
 
 def configure(cfg, args) -> None:
@@ -384,6 +442,35 @@ def configure(cfg, args) -> None:
   if args.seed is not None:
     cfg.ppo.seed = args.seed
   experiment.validate(cfg)
+  check_device_split(cfg)
+
+
+def check_device_split(cfg) -> None:
+  """ConfigError unless ppo.num_envs and ppo.batch_size divide by the devices that Brax's PPO
+  splits them over (every local device of every process), which ppo.train would assert or
+  fail to reshape only after compiling."""
+  from detumble_jax import distributed, experiment  # pylint: disable=import-outside-toplevel
+  devices, local = distributed.training_devices(cfg.ppo.get("max_devices_per_host"))
+  for key in ("num_envs", "batch_size"):
+    value = cfg.ppo[key]
+    if value % devices:
+      raise experiment.ConfigError(
+          f"ppo.{key}={value} does not divide by the {devices} devices that Brax's PPO "
+          f"splits it over ({layout(local)}); use a multiple of {devices}")
+
+
+def layout(local: int) -> str:
+  """'1 process x 2 local devices'."""
+  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
+  n = distributed.process_count()
+  return (f"{n} process{'es' if n > 1 else ''} x {local} local device{'s' if local > 1 else ''}")
+
+
+def device_line(cfg) -> str:
+  """'devices: 2 (1 process x 2 local devices), 4 envs each'."""
+  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
+  devices, local = distributed.training_devices(cfg.ppo.get("max_devices_per_host"))
+  return f"devices: {devices} ({layout(local)}), {cfg.ppo.num_envs // devices} envs each"
 
 
 def prepared(cfg, done_before: int):
@@ -570,22 +657,36 @@ def resume(args) -> pathlib.Path:
 
 def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet, train_args, eval_env,
                     wall_before=0.0):
-  """ppo.train on DetumbleEnv with the fresh-reset wrapper; writes the curve at the end."""
+  """ppo.train on DetumbleEnv with the fresh-reset wrapper; writes the curve at the end.
+
+  run_dir None: a process after the first, which records nothing. Process 0 first sends
+  the others this plan (on one process, nothing), so that every process trains the same.
+  """
   enable_compile_cache()
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
-  from detumble_jax import checkpoints, compat  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints, compat, distributed, experiment  # pylint: disable=import-outside-toplevel
 
   p = cfg.ppo
   interval = p.num_timesteps / max(p.num_evals - 1, 1)
   num_evals = max(2, math.ceil(remaining / interval) + 1)
-  recorder = Recorder(cfg, run_dir, done_before, quiet, eval_env, wall_before)
+  if run_dir is None:
+    recorder = NoRecorder()
+  else:
+    recorder = Recorder(cfg, run_dir, done_before, quiet, eval_env, wall_before)
   with compat.compile_once(), contextlib.closing(recorder):  # the training epoch compiles once
+    if run_dir is not None:
+      distributed.send_plan(distributed.Plan(experiment.to_json(cfg), done_before, remaining,
+                                             restore))
+      if not quiet:
+        print(device_line(cfg), flush=True)
     ppo.train(
         run_evals=False, num_timesteps=remaining, num_evals=num_evals,
         restore_params=None if restore is None else checkpoints.tree_to_params(restore),
         progress_fn=recorder.progress, policy_params_fn=recorder.save,
         log_training_metrics=cfg.run.get("log_training_metrics", True),
         training_metrics_steps=int(interval), **train_args)
+  if run_dir is None:
+    return
   try:
     from detumble_jax import plots  # pylint: disable=import-outside-toplevel
     plots.training_curve(run_dir / METRICS_FILE, run_dir / "training_curve.png")
@@ -596,19 +697,43 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet, train_
 def main(argv=None) -> int:
   """Entry point: one clear error line and exit code 2 on bad input or a failed run."""
   set_gpu_xla_flags()
-  from detumble_jax import checkpoints, experiment, model, rundir  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints, distributed, experiment, model, rundir  # pylint: disable=import-outside-toplevel
   try:
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    settings = distributed.settings(args.coordinator, args.num_processes, args.process_id)
+    if settings is not None:
+      distributed.initialize(settings)  # before anything starts a JAX backend
     run_dir = run(args)
+  except distributed.Stop as e:
+    if e.refused:
+      print(f"error: {distributed.describe()}: process 0 refused the run (its error line says "
+            "why)", file=sys.stderr)
+      return EXIT_BAD_INPUT
+    print(f"{distributed.describe()}: nothing to train (process 0 found the run complete)")
+    return 0
   except (UsageError, TrainingError, experiment.ConfigError, checkpoints.CheckpointError,
-          model.SceneError, rundir.RunDirError, FileExistsError, PermissionError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    return EXIT_BAD_INPUT
+          model.SceneError, rundir.RunDirError, distributed.DistributedError, FileExistsError,
+          PermissionError) as e:
+    return failed(f"error: {e}")
   except OSError as e:
-    print(f"error: {e.strerror or e}: {getattr(e, 'filename', '')}", file=sys.stderr)
-    return EXIT_BAD_INPUT
-  print(f"run directory: {run_dir}")
+    return failed(f"error: {e.strerror or e}: {getattr(e, 'filename', '')}")
+  if run_dir is None:
+    print(f"{distributed.describe()}: trained; process 0 wrote the run")
+  else:
+    print(f"run directory: {run_dir}")
   return 0
+
+
+def failed(line: str) -> int:
+  """Prints the error line; EXIT_BAD_INPUT. A process that fails while the others train
+  ends at once: they wait in collectives that it will never join, and a normal exit would
+  wait for them in jax.distributed's shutdown barrier."""
+  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
+  print(line, file=sys.stderr, flush=True)
+  if distributed.training_began():
+    sys.stdout.flush()
+    os._exit(EXIT_BAD_INPUT)  # pylint: disable=protected-access
+  return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

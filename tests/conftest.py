@@ -1,4 +1,5 @@
-"""Shared, expensive fixtures: one env, and the smoke, KL-probe and signal runs started in the background."""
+"""Shared, expensive fixtures: one env, and the smoke, KL-probe, signal and multi-device runs
+started in the background."""
 
 import os
 import pathlib
@@ -8,6 +9,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+from typing import NamedTuple
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite is compile-bound (tiny batches, MJX programs): XLA:CPU's backend optimisations
@@ -206,3 +208,291 @@ def kl_probe_run(smoke_chain) -> pathlib.Path:
   """The JSON that `python -m tools.kl_probe` wrote for KL_PROBE_VARIANTS on the smoke run."""
   smoke_chain.wait(KL_PROBE)
   return smoke_chain.root / KL_PROBE_JSON
+
+
+# --- several devices, several processes (test_multidevice.py) --------------------------------
+TWO_DEVICES_FLAG = "--xla_force_host_platform_device_count=2"
+TRAIN_TIMEOUT_S = 1200  # a training job (its processes together), killed beyond it: a hang
+REFUSAL_TIMEOUT_S = 180  # a job refused before it trains
+SMOKE_TRAIN = ["--exp", "smoke", "--out", "run"]  # relative: in each process's own folder
+
+
+class Ran(NamedTuple):
+  """One process of a job, after it ended or was killed at the job's deadline."""
+  pid: int
+  returncode: int
+  stdout: str
+  stderr: str
+  timed_out: bool
+
+
+class Jobs:
+  """Steps run one after another in a thread of their own, like Chain's commands. A step
+  launches a job (processes started together, with one deadline) and returns what the tests
+  read; its result or exception is kept for them. kill() ends the running job and skips the
+  steps not begun.
+  """
+
+  def __init__(self, root: pathlib.Path, steps: dict):
+    self.root, self.steps = root, steps
+    self.done = {name: threading.Event() for name in steps}
+    self.results, self.errors, self.procs, self.stopped = {}, {}, [], False
+    self.lock = threading.Lock()  # kill() against launch() starting processes
+    threading.Thread(target=self._run, daemon=True).start()
+
+  def _run(self):
+    import time  # pylint: disable=import-outside-toplevel
+    try:
+      with open(self.root / "jobs.log", "w") as log:
+        for name, step in self.steps.items():
+          if self.stopped:
+            break
+          t0 = time.monotonic()
+          try:
+            self.results[name] = step(self)
+          except BaseException as e:  # pylint: disable=broad-except
+            self.errors[name] = e
+          log.write(f"{name}: {time.monotonic() - t0:.1f} s {self.errors.get(name, '')}\n")
+          log.flush()
+          self.done[name].set()
+    finally:
+      for event in self.done.values():  # the skipped steps too: their tests fail, not hang
+        event.set()
+
+  def wait(self, name: str):
+    """Step `name`'s result once it has ended; its exception re-raised."""
+    self.done[name].wait()
+    if name in self.errors:
+      raise self.errors[name]
+    assert name in self.results, f"background step {name!r} did not run (the session ended)"
+    return self.results[name]
+
+  def launch(self, name: str, commands, timeout_s: float) -> list:
+    """Runs the (argv, cwd, env) commands together: [Ran] in their order, each killed
+    (SIGKILL: JAX's preemption notifier catches SIGTERM) at timeout_s. Their output is
+    in root/name.i.out and .err."""
+    import time  # pylint: disable=import-outside-toplevel
+    with self.lock:
+      if self.stopped:
+        raise RuntimeError("the session ended")
+      self.procs, files = [], []
+      for i, (argv, cwd, env) in enumerate(commands):
+        out, err = self.root / f"{name}.{i}.out", self.root / f"{name}.{i}.err"
+        with open(out, "w") as o, open(err, "w") as e:
+          self.procs.append(subprocess.Popen(argv, cwd=cwd, env=env, stdout=o, stderr=e))
+        files.append((out, err))
+    procs, deadline = self.procs, time.monotonic() + timeout_s
+    while (not self.stopped and time.monotonic() < deadline
+           and any(p.poll() is None for p in procs)):
+      time.sleep(0.5)
+    late = [p.poll() is None for p in procs]
+    self._kill(procs)
+    return [Ran(p.pid, p.returncode, o.read_text(), e.read_text(), t)
+            for p, (o, e), t in zip(procs, files, late)]
+
+  @staticmethod
+  def _kill(procs):
+    for p in procs:
+      if p.poll() is None:
+        p.kill()
+        p.wait()
+
+  def kill(self):
+    """Ends the running job and skips the steps not begun."""
+    with self.lock:
+      self.stopped = True
+      self._kill(self.procs)
+
+
+def free_port() -> int:
+  """A TCP port free on 127.0.0.1 now (the coordinator binds it a moment later)."""
+  import socket  # pylint: disable=import-outside-toplevel
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    return s.getsockname()[1]
+
+
+def job_env(*xla_flags, **extra) -> dict:
+  """A job's environment: this session's (its compile cache included), the CPU, the
+  repository importable from any working directory, more XLA flags and `extra`."""
+  path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+  flags = " ".join((os.environ.get("XLA_FLAGS", ""),) + xla_flags).strip()
+  return dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=path, XLA_FLAGS=flags, **extra)
+
+
+def private_cache(root: pathlib.Path) -> dict:
+  """job_env's variables for a compile cache of its own in root/cache that keeps every
+  program, so that cache_entries lists what a job compiled."""
+  (root / "cache").mkdir(parents=True)
+  return dict(JAX_COMPILATION_CACHE_DIR=str(root / "cache"),
+              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+
+
+def cache_entries(root: pathlib.Path) -> list:
+  """The programs in root/cache ('jit__psum', ...), sorted (its files: NAME-KEY-cache)."""
+  return sorted(p.name.rsplit("-", 2)[0] for p in (root / "cache").iterdir())
+
+
+def train_command(argv, cwd, env) -> tuple:
+  """(argv, cwd, env) of `python -m detumble_jax.train argv`."""
+  return [sys.executable, "-m", "detumble_jax.train", *argv], cwd, env
+
+
+def two_processes(argv, cwds, env, by_flags=True) -> list:
+  """The train commands of processes 0 and 1 of one job, in the folders `cwds`, with their
+  coordinator on a free 127.0.0.1 port; the settings by flags or by the JAX_* variables."""
+  address = f"127.0.0.1:{free_port()}"
+  env = {**env, "JAX_COORDINATOR_BIND_ADDRESS": address}  # this host only, not every interface
+  commands = []
+  for i, cwd in enumerate(cwds):
+    cwd.mkdir(parents=True, exist_ok=True)
+    if by_flags:
+      flags = ["--coordinator", address, "--num-processes", str(len(cwds)), "--process-id", str(i)]
+      commands.append(train_command([*argv, *flags], cwd, env))
+    else:
+      commands.append(train_command(argv, cwd, {
+          **env, "JAX_COORDINATOR_ADDRESS": address, "JAX_NUM_PROCESSES": str(len(cwds)),
+          "JAX_PROCESS_ID": str(i)}))
+  return commands
+
+
+def killed_after_first_checkpoint(run: pathlib.Path, dst: pathlib.Path) -> pathlib.Path:
+  """A copy of a finished run as if killed while evaluating its first checkpoint: the later
+  checkpoints and the rows from the first checkpoint's step on are gone."""
+  import json  # pylint: disable=import-outside-toplevel
+  shutil.copytree(run, dst)
+  steps = sorted(int(p.name) for p in (dst / "checkpoints").iterdir() if p.name.isdigit())
+  for step in steps[1:]:
+    shutil.rmtree(dst / "checkpoints" / str(step))
+  rows = [json.loads(line) for line in (dst / "metrics.jsonl").read_text().splitlines()]
+  (dst / "metrics.jsonl").write_text(
+      "".join(json.dumps(r) + "\n" for r in rows if r["env_steps"] < steps[0]))
+  return dst
+
+
+def succeeded(runs) -> list:
+  """runs, once every process exited 0; else RuntimeError with the first failure's stderr."""
+  for r in runs:
+    if r.returncode != 0:
+      why = "killed at its deadline" if r.timed_out else f"exit code {r.returncode}"
+      raise RuntimeError(f"pid {r.pid}: {why}\n{r.stderr[-3000:]}")
+  return runs
+
+
+def two_devices_steps(smoke_chain) -> dict:
+  """The two-device chain's steps, by the fixture names that test_multidevice.py reads."""
+
+  def two_devices_refusal(jobs):
+    """(Ran, whether --out was made, the programs compiled) of ppo.batch_size=3 on 2 devices."""
+    root, out = jobs.root / "refused", jobs.root / "refused" / "run"
+    env = job_env(TWO_DEVICES_FLAG, **private_cache(root))
+    argv = ["--exp", "smoke", "--out", str(out), "--set", "ppo.num_envs=6",
+            "--set", "ppo.batch_size=3", "--quiet"]
+    (ran,) = jobs.launch("refused", [train_command(argv, ROOT, env)], REFUSAL_TIMEOUT_S)
+    return ran, out.exists(), cache_entries(root)
+
+  def two_devices_resumed_run(jobs):
+    """(Ran, run) of the smoke run, killed after its first checkpoint, resumed on 2 devices."""
+    if smoke_chain is None:
+      raise RuntimeError("the smoke chain was not started")
+    smoke_chain.wait(SMOKE)
+    run = killed_after_first_checkpoint(smoke_chain.root / SMOKE_RUN, jobs.root / "resumed")
+    env = job_env(TWO_DEVICES_FLAG)  # the session's cache: the smoke run's evaluation program
+    (ran,) = jobs.launch("resumed", [train_command(["--resume", str(run)], ROOT, env)],
+                         TRAIN_TIMEOUT_S)
+    return ran, run
+
+  return {"two_devices_refusal": two_devices_refusal,
+          "two_devices_resumed_run": two_devices_resumed_run}
+
+
+def two_processes_steps() -> dict:
+  """The two-process chain's steps, by the fixture names that test_multidevice.py reads."""
+
+  def process_0_refusal(jobs):
+    """([Ran], working folders, the programs compiled) of ppo.num_envs=3 on 2 processes."""
+    root = jobs.root / "refused"
+    cwds = [root / "p0", root / "p1"]
+    argv = [*SMOKE_TRAIN, "--set", "ppo.num_envs=3", "--set", "ppo.batch_size=3", "--quiet"]
+    runs = jobs.launch("refused", two_processes(argv, cwds, job_env(**private_cache(root))),
+                       REFUSAL_TIMEOUT_S)
+    return runs, cwds, cache_entries(root)
+
+  def two_processes_run(jobs):
+    """([Ran], working folders [p0, p1]) of a new smoke run, p0/run; p1 is read-only."""
+    cwds = [jobs.root / "p0", jobs.root / "p1"]
+    commands = two_processes(SMOKE_TRAIN, cwds, job_env())
+    cwds[1].chmod(0o555)
+    return jobs.launch("run", commands, TRAIN_TIMEOUT_S), cwds
+
+  def two_processes_resumed_run(jobs):
+    """([Ran], working folders) of p0/resumed: that run, killed after its first checkpoint,
+    resumed by two processes with the JAX_* settings (p1/resumed does not exist)."""
+    runs, cwds = jobs.wait("two_processes_run")
+    succeeded(runs)
+    killed_after_first_checkpoint(cwds[0] / "run", cwds[0] / "resumed")
+    commands = two_processes(["--resume", "resumed"], cwds, job_env(), by_flags=False)
+    return jobs.launch("resumed", commands, TRAIN_TIMEOUT_S), cwds
+
+  return {"process_0_refusal": process_0_refusal, "two_processes_run": two_processes_run,
+          "two_processes_resumed_run": two_processes_resumed_run}
+
+
+NEEDS = {"two_processes_resumed_run": "two_processes_run"}  # resumes the run made before
+# the steps of each chain, by the fixture names that test_multidevice.py reads
+JOB_CHAINS = {"two_devices_chain": ("two_devices_refusal", "two_devices_resumed_run"),
+              "two_processes_chain": ("process_0_refusal", "two_processes_run",
+                                      "two_processes_resumed_run")}
+JOB_FIXTURES = tuple(step for steps in JOB_CHAINS.values() for step in steps)
+
+
+def pytest_collection_modifyitems(items):
+  """The tests that read these jobs run last, so that the other tests run while they train."""
+  items.sort(key=lambda item: any(f in JOB_FIXTURES for f in getattr(item, "fixturenames", ())))
+
+
+def start_jobs(request, tmp_path_factory, name: str, steps: dict):
+  """Jobs of the steps that the selected tests need; None when they need none."""
+  wanted = {s for s in steps if selected(request, s)}
+  wanted |= {NEEDS[s] for s in wanted if s in NEEDS}
+  if not wanted:
+    return None
+  return Jobs(tmp_path_factory.mktemp(name), {s: f for s, f in steps.items() if s in wanted})
+
+
+@pytest.fixture(scope="session", autouse=True)
+def two_devices_chain(request, tmp_path_factory, smoke_chain, xla_cache):
+  """One process with two CPU devices: a refused start, then, once the smoke run is there,
+  its resume; started with the session. None when no selected test needs them."""
+  assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(xla_cache)  # the jobs inherit it
+  jobs = start_jobs(request, tmp_path_factory, "two-devices", two_devices_steps(smoke_chain))
+  yield jobs
+  if jobs is not None:
+    jobs.kill()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def two_processes_chain(request, tmp_path_factory, xla_cache):
+  """Two processes of one CPU device each: a refused start, a new run, its resume; started
+  with the session. None when no selected test needs them."""
+  assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(xla_cache)  # the jobs inherit it
+  jobs = start_jobs(request, tmp_path_factory, "two-processes", two_processes_steps())
+  yield jobs
+  if jobs is not None:
+    jobs.kill()
+    for p in jobs.root.rglob("*"):  # p1 is read-only: writable again for pytest to remove
+      if p.is_dir():
+        p.chmod(0o755)
+
+
+def job_fixture(chain: str, step: str):
+  """The session fixture `step`: what that step of the background chain `chain` left."""
+  def fixture(request):
+    return request.getfixturevalue(chain).wait(step)
+  fixture.__name__, fixture.__doc__ = step, f"What {chain}'s step {step} left."
+  return pytest.fixture(scope="session", name=step)(fixture)
+
+
+for _chain, _steps in JOB_CHAINS.items():
+  for _step in _steps:
+    globals()[_step] = job_fixture(_chain, _step)

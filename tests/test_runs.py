@@ -398,3 +398,11 @@ def test_resume_falls_back_past_a_corrupt_checkpoint(smoke_run, tmp_path, capsys
   np.testing.assert_array_equal(calls["restore_params"][0].mean, tree["normalizer"]["mean"])
   assert calls["num_timesteps"] == checkpoints.read_config(run)["ppo"]["num_timesteps"] - older
   assert max(r["env_steps"] for r in rows(run)) == older
+
+
+def test_records_name_the_project_s_files_relative_to_its_root(tmp_path, monkeypatch):
+  root = rundir.PROJECT_ROOT
+  assert rundir.recorded_path(root / "checkpoints" / "paper") == "checkpoints/paper"
+  monkeypatch.chdir(root)
+  assert rundir.recorded_path("checkpoints/paper/../paper") == "checkpoints/paper"
+  assert rundir.recorded_path(tmp_path / "run" / "best") == str((tmp_path / "run" / "best").resolve())

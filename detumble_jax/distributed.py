@@ -1,0 +1,308 @@
+"""Several processes training one run: jax.distributed's setup and process 0's plan for the others.
+
+Every process runs the same `train` command with its own process id (several hosts, or several
+processes of one host). JAX connects them through a coordinator (jax.distributed.initialize)
+and Brax's PPO shards the environments over every device of every process. Process 0 alone
+reads and writes the run directory: it makes every check, takes the run's lock, then sends
+the other processes its plan (the config, the env steps done, the parameters to restore)
+in a collective broadcast, so that they need no access to the run directory at all.
+
+Settings, a flag winning over its environment variable:
+  --coordinator HOST:PORT   JAX_COORDINATOR_ADDRESS   process 0's address and a free port
+  --num-processes N         JAX_NUM_PROCESSES
+  --process-id I            JAX_PROCESS_ID            0 .. N-1; 0 writes the run
+Any one of them set makes the run distributed; JAX finds the missing ones on Slurm, Open MPI,
+Kubernetes and Cloud TPU. The coordinator listens on every interface of process 0's host
+unless JAX_COORDINATOR_BIND_ADDRESS (read by JAX) names one.
+"""
+
+import contextlib
+import dataclasses
+import io
+import json
+import os
+import warnings
+from typing import NamedTuple, Optional
+
+import numpy as np
+
+ENV_VARS = {"coordinator": "JAX_COORDINATOR_ADDRESS", "num_processes": "JAX_NUM_PROCESSES",
+            "process_id": "JAX_PROCESS_ID"}
+TRAIN, DONE, REFUSED = "train", "done", "refused"  # process 0's word to the others
+
+
+class DistributedError(ValueError):
+  """Bad distributed settings, or processes that could not connect."""
+
+
+class Stop(Exception):
+  """Process 0 sent no plan: its run was refused (`refused`) or had nothing left to train."""
+
+  def __init__(self, refused: bool):
+    super().__init__(REFUSED if refused else DONE)
+    self.refused = refused
+
+
+class Settings(NamedTuple):
+  """jax.distributed.initialize's arguments; None: JAX's cluster detection finds it."""
+  coordinator: Optional[str]
+  num_processes: Optional[int]
+  process_id: Optional[int]
+
+
+class Plan(NamedTuple):
+  """What process 0 trains, as every process must: the same config, steps and parameters."""
+  config: str  # experiment.to_json of the training config (curriculum fields scheduled)
+  done_before: int  # env steps of the checkpoint resumed from (0 for a new run)
+  remaining: int  # env steps to train
+  restore: Optional[dict]  # the checkpoint's params tree (checkpoints.params_to_tree), or None
+
+
+_word = []  # process 0's word, once sent or received: one per process and run
+
+
+def settings(coordinator=None, num_processes=None, process_id=None,
+             environ=os.environ) -> Optional[Settings]:
+  """The distributed settings from flags, else from ENV_VARS; None when none is set.
+
+  DistributedError for a malformed address, a non-integer or out-of-range count or id.
+  """
+  coordinator = coordinator or environ.get(ENV_VARS["coordinator"]) or None
+  if num_processes is None:
+    num_processes = _env_int(environ, ENV_VARS["num_processes"])
+  if process_id is None:
+    process_id = _env_int(environ, ENV_VARS["process_id"])
+  if coordinator is None and num_processes is None and process_id is None:
+    return None
+  if coordinator is not None:
+    check_address(coordinator)
+  if num_processes is not None and num_processes < 1:
+    raise DistributedError(f"the number of processes must be at least 1, not {num_processes}")
+  if process_id is not None and process_id < 0:
+    raise DistributedError(f"a process id must be 0 or more, not {process_id}")
+  if None not in (num_processes, process_id) and process_id >= num_processes:
+    raise DistributedError(f"process id {process_id} is not below the number of processes "
+                           f"{num_processes} (ids run from 0)")
+  return Settings(coordinator, num_processes, process_id)
+
+
+def _env_int(environ, name) -> Optional[int]:
+  """An environment variable's integer value; None when unset or empty."""
+  text = environ.get(name, "").strip()
+  if not text:
+    return None
+  try:
+    return int(text)
+  except ValueError:
+    raise DistributedError(f"{name}={text!r} is not an integer") from None
+
+
+def check_address(address: str) -> None:
+  """DistributedError unless address is HOST:PORT with a port in 1..65535."""
+  host, _, port = address.rpartition(":")
+  if not host or not port.isdigit() or not 0 < int(port) < 65536:
+    raise DistributedError(f"coordinator {address!r} is not HOST:PORT (e.g. 10.0.0.1:1234)")
+
+
+def initialize(s: Settings) -> None:
+  """jax.distributed.initialize with these settings; before anything starts a JAX backend.
+
+  DistributedError (one line) when JAX refuses them or the processes cannot connect.
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+  try:
+    jax.distributed.initialize(coordinator_address=s.coordinator, num_processes=s.num_processes,
+                               process_id=s.process_id)
+  except (ValueError, TypeError, RuntimeError) as e:  # JaxRuntimeError is a RuntimeError
+    first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    raise DistributedError(f"jax.distributed.initialize failed: {first}") from e
+  from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+  # On the CPU, Gloo's first collective over a set of devices waits at most 30 s for every
+  # process to arrive; the later ones wait as long as they need. Made now, while every
+  # process is at the same point: process 0's checks, builds and evaluations may then keep
+  # the others waiting for minutes.
+  multihost_utils.sync_global_devices("detumble_jax.distributed: connected")
+  if jax.process_count() > 1:
+    use_legacy_pmap()  # before Brax's first pmap
+
+
+def use_legacy_pmap() -> bool:
+  """Turns on jax's legacy pmap where jax still has it (0.9); whether it did.
+
+  jax 0.9's pmap, built on shard_map, gives each of several processes outputs that no later
+  jit takes ("CopyArrays only supports destination device list of the same size as the
+  array device lists", at Brax's first jnp.mean of the epoch's metrics; seen with two CPU
+  processes). The legacy pmap runs Brax's PPO there. jax 0.10 removed the switch.
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+  if not hasattr(jax.config, "jax_pmap_shmap_merge"):
+    return False
+  with warnings.catch_warnings():  # its deprecation is known: this is the switch's last jax
+    warnings.simplefilter("ignore", DeprecationWarning)
+    jax.config.update("jax_pmap_shmap_merge", False)
+  return True
+
+
+def process_index() -> int:
+  """This process's index (0 when not distributed)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  return jax.process_index()
+
+
+def process_count() -> int:
+  """The number of processes (1 when not distributed)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  return jax.process_count()
+
+
+def describe() -> str:
+  """'process 1 of 2'."""
+  return f"process {process_index()} of {process_count()}"
+
+
+def training_devices(max_devices_per_host=None) -> tuple:
+  """(all devices, local devices) that Brax's ppo.train shards the environments over."""
+  import jax  # pylint: disable=import-outside-toplevel
+  local = jax.local_device_count()
+  if max_devices_per_host:
+    local = min(local, max_devices_per_host)
+  return local * jax.process_count(), local
+
+
+# --- process 0's plan, broadcast to the others ------------------------------------------------
+def send_plan(plan: Plan) -> None:
+  """Process 0: sends the plan to every other process (nothing to do on one process)."""
+  if process_count() > 1:
+    _send({"word": TRAIN, "config": plan.config, "done_before": plan.done_before,
+           "remaining": plan.remaining}, plan.restore)
+
+
+def send_stop(refused: bool) -> None:
+  """Process 0: tells the others there is nothing to train, unless a plan went already."""
+  if process_count() > 1 and not _word:
+    _send({"word": REFUSED if refused else DONE}, None)
+
+
+def receive_plan() -> Plan:
+  """Any other process: process 0's plan; Stop if it sent none."""
+  header, tree = _receive()
+  _word.append(header["word"])
+  if header["word"] != TRAIN:
+    raise Stop(refused=header["word"] == REFUSED)
+  return Plan(header["config"], header["done_before"], header["remaining"], tree)
+
+
+def training_began() -> bool:
+  """Whether this process sent or received a plan: the processes are training together."""
+  return _word == [TRAIN]
+
+
+def _send(header: dict, tree) -> None:
+  """Two broadcasts: the header as JSON (with the tree's key paths), the leaves as npz."""
+  _word.append(header["word"])
+  leaves = flatten(tree) if tree is not None else {}
+  header = {**header, "keys": list(leaves), "tree": tree is not None}
+  arrays = io.BytesIO()
+  np.savez(arrays, *leaves.values())
+  broadcast_bytes(json.dumps(header).encode())
+  broadcast_bytes(arrays.getvalue())
+
+
+def _receive():
+  """(header, tree or None) of _send's two broadcasts."""
+  header = json.loads(broadcast_bytes(None).decode())
+  with np.load(io.BytesIO(broadcast_bytes(None))) as arrays:
+    leaves = {tuple(k): arrays[f"arr_{i}"] for i, k in enumerate(header["keys"])}
+  return header, unflatten(leaves) if header["tree"] else None
+
+
+def broadcast_bytes(data: Optional[bytes]) -> bytes:
+  """Process 0's bytes on every process (a collective: every process calls it in turn)."""
+  from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+  size = np.int32(len(data) if data is not None else 0)  # jax's default ints: 32 bits
+  size = int(multihost_utils.broadcast_one_to_all(size))
+  payload = np.frombuffer(data, np.uint8) if data is not None else np.zeros(size, np.uint8)
+  return multihost_utils.broadcast_one_to_all(payload).astype(np.uint8).tobytes()
+
+
+def flatten(tree, prefix=()) -> dict:
+  """{key path tuple: numpy array} of a nested dict of arrays."""
+  if isinstance(tree, dict):
+    out = {}
+    for key, value in tree.items():
+      out.update(flatten(value, prefix + (key,)))
+    return out
+  return {prefix: np.asarray(tree)}
+
+
+def unflatten(leaves: dict) -> dict:
+  """The nested dict that flatten made these leaves of."""
+  tree = {}
+  for path, value in leaves.items():
+    node = tree
+    for key in path[:-1]:
+      node = node.setdefault(key, {})
+    node[path[-1]] = value
+  return tree
+
+
+# --- Orbax on process 0 alone -------------------------------------------------------------------
+@contextlib.contextmanager
+def checkpoints_on_this_process():
+  """Within: every Orbax CheckpointManager works for this process alone.
+
+  Orbax's managers hold every process at a barrier in each save and restore, but Brax calls
+  policy_params_fn (which saves) on process 0 only: the others never come, and process 0
+  would wait for them until Orbax's timeout.
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+  import orbax.checkpoint as ocp  # pylint: disable=import-outside-toplevel
+  if jax.process_count() == 1:
+    yield
+    return
+  alone = ocp.options.MultiprocessingOptions(primary_host=jax.process_index(),
+                                             active_processes={jax.process_index()})
+  shared = ocp.CheckpointManager
+
+  class ThisProcessOnly(shared):
+
+    def __init__(self, directory, *args, options=None, **kwargs):
+      options = dataclasses.replace(options or ocp.CheckpointManagerOptions(),
+                                    multiprocessing_options=alone)
+      super().__init__(directory, *args, options=options, **kwargs)
+
+  ocp.CheckpointManager = ThisProcessOnly
+  try:
+    yield
+  finally:
+    ocp.CheckpointManager = shared
+
+
+# --- MJX on this process's device ---------------------------------------------------------------
+@contextlib.contextmanager
+def mjx_on_this_process():
+  """Within: MJX's put_model, put_data and make_data place on a device of this process.
+
+  Given no device, MJX picks jax.devices()[0], process 0's device on every process: the
+  others' envs would hold arrays they cannot use (Brax's reset fails: "Closing over
+  jax.Array that spans non-addressable (non process local) devices"). Passing
+  device=jax.local_devices()[0] in env.DetumbleEnv would do the same.
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+  from mujoco.mjx._src import io  # pylint: disable=import-outside-toplevel
+  if jax.process_count() == 1:
+    yield
+    return
+  resolve = io._resolve_impl_and_device  # pylint: disable=protected-access
+
+  def local(impl, device=None):
+    impl, device = resolve(impl, device)
+    if device.process_index != jax.process_index():
+      device = jax.local_devices(backend=device.platform)[0]
+    return impl, device
+
+  io._resolve_impl_and_device = local  # pylint: disable=protected-access
+  try:
+    yield
+  finally:
+    io._resolve_impl_and_device = resolve  # pylint: disable=protected-access

@@ -36,10 +36,8 @@ import time
 
 import numpy as np
 
+from detumble_jax.rundir import PROJECT_ROOT as ROOT, SHIPPED_CHECKPOINT as SHIPPED
 from tools.bench import commit
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-SHIPPED = ROOT / "checkpoints" / "paper"
 
 
 def cpu_model() -> str:
@@ -85,8 +83,8 @@ def reference(rp, pol, ix, steps) -> float:
   from detumble_jax import episodes as episodes_lib, replay  # pylint: disable=import-outside-toplevel
   inputs = [episodes_lib.episode_inputs(rp, 0, i, steps) for i in ix]
   t = time.perf_counter()
-  for draw, noise in inputs:
-    replay.run_episode(rp, draw, pol, noise, steps)
+  for draw, noise, flight in inputs:
+    replay.run_episode(rp, draw, pol, noise, steps, flight)
   return (time.perf_counter() - t) / len(ix)
 
 
@@ -204,7 +202,8 @@ def main(argv=None) -> int:
     if args.suite_episodes:
       result["suite_episodes_per_run"] = args.suite_episodes
       result["suite_wall_s"], result["suite_cpu_s"] = timed_command(
-          ["--suite", "robustness", "--episodes", str(args.suite_episodes), "--out", f"{tmp}/suite"])
+          ["--suite", "robustness", "--episodes", str(args.suite_episodes),
+           "--out", f"{tmp}/suite"])
   result["load_average_end"] = list(os.getloadavg())
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)

@@ -393,21 +393,30 @@ def flight_baseline_step(obs, state: FilterState, p: BaselineParams, fp: FilterP
 
 class FlightBaseline:
   """The NumPy flight baseline: obs (66,) -> action (20,), its filter state held between
-  calls; reset() before each episode."""
+  calls; reset() before each episode. initial_state() and step() are the same law as pure
+  functions, for one episode or a block (a leading episode axis in obs and the state)."""
 
   def __init__(self, cfg, mj_model, **gains):
     self.cfg = cfg
     self.params = baseline_params(cfg, mj_model, **gains)
     self.filter = filter_params(cfg, self.params)
-    self.state = filter_init(self.filter, cfg)
+    self.state = self.initial_state()
+
+  def initial_state(self) -> FilterState:
+    """One episode's state before its first observation: the prior, no command."""
+    return filter_init(self.filter, self.cfg)
+
+  def step(self, obs, state: FilterState):
+    """(action (..., 20), next FilterState) from encoded observations (..., 66)."""
+    obs = decode_rates(np.asarray(obs, np.float64), self.cfg)
+    return flight_baseline_step(obs, state, self.params, self.filter, self.cfg)
 
   def reset(self):
     """Forgets the episode: the prior, no command."""
-    self.state = filter_init(self.filter, self.cfg)
+    self.state = self.initial_state()
 
   def __call__(self, obs):
-    obs = decode_rates(np.asarray(obs, np.float64), self.cfg)
-    action, self.state = flight_baseline_step(obs, self.state, self.params, self.filter, self.cfg)
+    action, self.state = self.step(obs, self.state)
     return action
 
 

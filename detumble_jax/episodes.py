@@ -1,7 +1,9 @@
 """The episode engine: blocks of the MJX env's episodes stepped together on C MuJoCo.
 
 A block's episodes advance one policy step at a time, all together:
-  the policy     one call on the (B, 66) observations (one batched MLP pass);
+  the policy     one call on the (B, 66) observations (one batched MLP pass; a policy
+                 with a state per episode, the flight baseline's filter, also on its
+                 state rows: StateRows);
   the physics    one mujoco.batch.Batch call: every episode's substeps in C on a pool of
                  threads without the GIL, each episode its own simulation with its own
                  MjModel (the draw's target mass, inertia and CoM), recording what each
@@ -136,17 +138,33 @@ def block_policy(policy):
   return each
 
 
-def is_stateful(policy) -> bool:
-  """Whether policy carries an episode's state (baseline.FlightBaseline: reset() before each
-  episode)."""
-  return callable(getattr(policy, "reset", None))
+def has_state_rows(policy) -> bool:
+  """Whether a stateful policy also has its law as pure functions, initial_state() and
+  step(obs, state) -> (action, state), that take a leading episode axis."""
+  return all(callable(getattr(policy, name, None)) for name in ("initial_state", "step"))
+
+
+class StateRows:
+  """A pure stateful policy on a lane of n episodes: one state row per episode, the lane's
+  running rows stepped in one call (rows.Block: per row unless the step broadcasts)."""
+
+  def __init__(self, policy, n):
+    self.state = rows.stack([policy.initial_state()] * n)
+    self.step = rows.Block(policy.step)
+
+  def __call__(self, obs, ix):
+    action, state = self.step(obs, rows.row(self.state, ix))
+    rows.put(self.state, ix, state)
+    return np.asarray(action, np.float64)
 
 
 def lane_policy(policy, n):
   """policy for a lane of n episodes: (obs (L, 66), lane rows (L,)) -> (L, 20) actions. A
-  stateful policy runs as one fresh copy per episode, each on its own row; any other on the
-  block (block_policy)."""
-  if is_stateful(policy):
+  stateful policy runs on state rows (StateRows) where it has pure functions, else as one
+  fresh copy per episode, each on its own row; any other on the block (block_policy)."""
+  if replay.is_stateful(policy):
+    if has_state_rows(policy):
+      return StateRows(policy, n)
     copies = [copy.deepcopy(policy) for _ in range(n)]
     for c in copies:
       c.reset()

@@ -261,3 +261,24 @@ def test_flight_numpy_and_jax_forms_agree(env, flight_cfg, params):
   numpy_policy.reset()
   np.testing.assert_array_equal(numpy_policy.state.covariance, numpy_policy.filter.prior_cov)
   np.testing.assert_array_equal(numpy_policy.state.momentum, 0.0)
+
+
+def test_flight_baseline_on_state_rows_equals_one_copy_per_episode(env, flight_cfg, params):
+  """episodes.StateRows, the engine's form of the flight baseline on a lane (one filter state
+  row per episode, the running rows stepped in one call), against one FlightBaseline per
+  episode, while episodes stop and the lane steps fewer rows."""
+  from detumble_jax import episodes  # pylint: disable=import-outside-toplevel
+  policy = baseline.make_baseline(flight_cfg, env.mj_model)
+  lane = episodes.lane_policy(policy, 4)
+  assert isinstance(lane, episodes.StateRows)
+  copies = [baseline.make_baseline(flight_cfg, env.mj_model) for _ in range(4)]
+  obs = encoded(random_observations(params, 6 * 4, 1.0, seed=5), flight_cfg).reshape(6, 4, -1)
+  for k, live in enumerate([[0, 1, 2, 3], [0, 1, 2, 3], [0, 2, 3], [0, 2, 3], [2], [2]]):
+    live = np.asarray(live)
+    got = lane(obs[k, live], live)
+    want = np.stack([copies[i](obs[k, i]) for i in live])
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+  for i in range(4):  # each row's filter is its episode's, the stopped ones untouched since
+    np.testing.assert_allclose(lane.state.covariance[i], copies[i].state.covariance, rtol=1e-12)
+    np.testing.assert_allclose(lane.state.momentum[i], copies[i].state.momentum, rtol=1e-12,
+                               atol=1e-15)

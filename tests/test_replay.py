@@ -341,7 +341,7 @@ def test_engine_matches_run_episode_with_sensing_and_actuation_as_flown():
   cfg = config_lib.with_flight_actuation(config_lib.with_flight_sensing(config_lib.default_config()))
   rp = replay.Replayer(cfg)
   make = lambda: policy_lib.make_policy("baseline", config_dict.FrozenConfigDict(cfg), rp.model)
-  assert episodes.is_stateful(make())
+  assert isinstance(episodes.lane_policy(make(), 2), episodes.StateRows)
   n = 4
   with episodes.Engine(cfg, threads=2) as engine:
     (_, rec), = episodes.run(engine, make, n, 0, ENGINE_STEPS, keep=episodes.EVERYTHING,

@@ -28,11 +28,11 @@ import time
 
 import numpy as np
 
-from detumble_jax import episodes, metrics, policy as policy_lib, replay, report, robustness, video
+from detumble_jax import (episodes, metrics, policy as policy_lib, replay, report, robustness,
+                          rundir, video)
 
 EXIT_BAD_INPUT = 2
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-DEFAULT_CHECKPOINT = ROOT / "checkpoints" / "paper"
+DEFAULT_CHECKPOINT = rundir.SHIPPED_CHECKPOINT
 
 
 class EvalError(ValueError):
@@ -120,7 +120,7 @@ def load_env_config(args):
       raise checkpoints.CheckpointError(f"checkpoint directory {ckpt} does not exist{hint}")
     full = experiment.from_dict(checkpoints.read_config(ckpt))  # ConfigError: one line
     experiment.validate(full)
-    cfg, source = full.env, str(ckpt / checkpoints.CONFIG_FILE)
+    cfg, source = full.env, rundir.recorded_path(ckpt / checkpoints.CONFIG_FILE)
   cfg.curriculum.fixed_level = 1.0  # the full ranges, no curriculum
   try:
     config_lib.validate(cfg)
@@ -190,7 +190,7 @@ def evaluate(args, s):
   rp = s["rp"]
   res = {
       "episodes": args.episodes, "policy": args.policy,
-      "checkpoint": str(s["ckpt"]) if s["ckpt"] else None,
+      "checkpoint": rundir.recorded_path(s["ckpt"]) if s["ckpt"] else None,
       "checkpoint_step": getattr(s["mlp"], "step", None), "config_source": s["source"],
       "seed": args.seed, "nominal_inertia": args.nominal, "steps": steps,
       "t_final_s": steps * rp.policy_dt, "workers": workers,
@@ -212,7 +212,7 @@ def run_suite(args, s):
   results = robustness.run_suite(s["cfg"], s["mlp"], args.episodes, args.seed, args.workers,
                                  args.steps, suite)
   summary = {"suite": args.suite, "episodes_per_run": args.episodes, "seed": args.seed,
-             "checkpoint": str(s["ckpt"]), "checkpoint_step": s["mlp"].step,
+             "checkpoint": rundir.recorded_path(s["ckpt"]), "checkpoint_step": s["mlp"].step,
              "conditions": [c.name for c in suite],
              "policies": list(robustness.POLICIES), "results": results,
              "wall_s": time.time() - t0}

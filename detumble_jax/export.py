@@ -31,12 +31,11 @@ import sys
 
 import numpy as np
 
-from detumble_jax import control, observe
+from detumble_jax import control, observe, rundir
 from detumble_jax import policy as policy_lib
 
 EXIT_BAD_INPUT = 2
-ROOT = pathlib.Path(__file__).resolve().parent.parent
-DEFAULT_CHECKPOINT = ROOT / "checkpoints" / "paper"
+DEFAULT_CHECKPOINT = rundir.SHIPPED_CHECKPOINT
 FORMATS = ("onnx", "npz")
 ONNX_OPSET = 17  # Sub, Div, MatMul, Add, Tanh, Clip, Slice: in every runtime since 2022
 ONNX_IR_VERSION = 8  # the IR of opset 17, so older runtimes load the file
@@ -313,7 +312,7 @@ def _config_values(cfg):
 def _git_commit():
   """The checkout's commit, or None (no git, not a checkout)."""
   try:
-    out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
+    out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=rundir.PROJECT_ROOT, capture_output=True,
                          text=True, timeout=10, check=True)
   except (OSError, subprocess.SubprocessError):
     return None
@@ -338,7 +337,7 @@ def sidecar(mlp, cfg, checkpoint, fmt, file_name):
       "observation": observation_doc(cfg),
       "action": action_doc(cfg, policy_dt),
       "config": _config_values(cfg),
-      "source": {"checkpoint": str(checkpoint), "checkpoint_step": mlp.step,
+      "source": {"checkpoint": rundir.recorded_path(checkpoint), "checkpoint_step": mlp.step,
                  "git_commit": _git_commit(),
                  "exported": datetime.datetime.now(datetime.timezone.utc).isoformat(
                      timespec="seconds")},

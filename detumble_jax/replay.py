@@ -234,7 +234,8 @@ def first_observation(rp, kin, noise0, sensor_episode, sensor_step0):
   cfg = rp.cfg
   zeros = np.zeros(np.shape(noise0)[:-1] + (control.N_JOINTS + control.N_WRENCH,))
   if not rp.sensing:
-    return observe.sanitize(observe.observation(kin, np.zeros_like(noise0), noise0, zeros, cfg)), None
+    obs = observe.observation(kin, np.zeros_like(noise0), noise0, zeros, cfg)
+    return observe.sanitize(obs), None
   meas, sensors = sensing.first_measurement(kin, sensor_episode, sensor_step0, noise0, cfg)
   return observe.sanitize(observe.measured_observation(meas, zeros, cfg)), sensors
 
@@ -312,6 +313,12 @@ def _loop(rp, draw, policy, noise, flight, steps, rec):
   return steps
 
 
+def is_stateful(policy) -> bool:
+  """Whether policy carries an episode's state (baseline.FlightBaseline: reset() before each
+  episode)."""
+  return callable(getattr(policy, "reset", None))
+
+
 def run_episode(rp, draw, policy, noise, steps=None, flight=None):
   """One episode from a TargetDraw; noise is (steps+1, 6) standard normals, one per observation
   (the target estimate's), flight the FlightNormals of the sensors and actuators as flown
@@ -326,7 +333,7 @@ def run_episode(rp, draw, policy, noise, steps=None, flight=None):
   if noise.shape != (steps + 1, 6):
     raise ValueError(f"noise has shape {noise.shape}, expected {(steps + 1, 6)}")
   flight = zero_flight_normals(steps) if flight is None else flight
-  if callable(getattr(policy, "reset", None)):  # a stateful policy: a fresh episode
+  if is_stateful(policy):  # a fresh episode
     policy.reset()
   m, d = rp.model, rp.data
   rec = records(steps, m.nq, m.nv)

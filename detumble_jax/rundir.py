@@ -16,6 +16,8 @@ import socket
 
 LOCK_FILE = ".lock"
 DEFAULT_PARENT = pathlib.Path("runs")
+PROJECT_ROOT = pathlib.Path(__file__).resolve().parent.parent
+SHIPPED_CHECKPOINT = PROJECT_ROOT / "checkpoints" / "paper"  # the shipped policy
 
 
 class RunDirError(ValueError):
@@ -155,3 +157,14 @@ def locked(path):
     yield lock
   finally:
     lock.release()
+
+
+def recorded_path(path) -> str:
+  """path as results record it: relative to the project's root where it lies inside it
+  (checkpoints/paper), else absolute, so that a record of the project's own files names no
+  machine's folders."""
+  full = pathlib.Path(path).resolve()
+  try:
+    return str(full.relative_to(PROJECT_ROOT))
+  except ValueError:
+    return str(full)

@@ -147,7 +147,8 @@ class Paced:
 
   def reset(self):
     """A new episode: the wrapped policy's reset() where it keeps a state."""
-    if callable(getattr(self.policy, "reset", None)):
+    from detumble_jax import replay  # pylint: disable=import-outside-toplevel
+    if replay.is_stateful(self.policy):
       self.policy.reset()
 
   def __call__(self, obs):

@@ -112,7 +112,7 @@ def test_sidecar_documents_observation_action_config_and_source(paper, tmp_path)
   assert doc["policy"]["layer_sizes"] == [66, 256, 256, 256, 20]
   assert doc["policy"]["rate_hz"] == pytest.approx(50.0)
   assert doc["source"]["checkpoint_step"] == 196608000
-  assert doc["source"]["checkpoint"] == str(PAPER)
+  assert doc["source"]["checkpoint"] == "checkpoints/paper"  # relative: it is the project's
 
 
 def test_command_line_writes_checks_and_reports(tmp_path, capsys):

@@ -20,7 +20,7 @@ import sys
 import numpy as np
 
 from detumble_jax import checkpoints, control, episodes, eval as eval_lib, metrics, observe
-from detumble_jax import rewards
+from detumble_jax import rewards, rundir
 from detumble_jax import policy as policy_lib
 
 
@@ -127,7 +127,8 @@ def main(argv=None) -> int:
     print(f"arm command, {name:26s}" + " ".join(f"{x:+.2f}" for x in arms))
   if a.out:
     pathlib.Path(a.out).write_text(json.dumps(
-        {"checkpoint": str(ckpt), "episodes": a.episodes, "seed": a.seed, "means": rows,
+        {"checkpoint": rundir.recorded_path(ckpt), "episodes": a.episodes, "seed": a.seed,
+         "means": rows,
          "prev_action_loop_first_episode_end": loop}, indent=1))
   return 0
 

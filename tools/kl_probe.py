@@ -16,7 +16,7 @@ import json
 import pathlib
 import sys
 
-from detumble_jax import checkpoints, eval as eval_lib, experiment, train
+from detumble_jax import checkpoints, eval as eval_lib, experiment, rundir, train
 
 
 def parse_variant(text):
@@ -85,7 +85,8 @@ def main(argv=None) -> int:
     print(f"minibatches {r['minibatches']:3d}  lr {r['learning_rate']:.0e}  kl_mean {kl}")
   if a.out:
     pathlib.Path(a.out).write_text(json.dumps(
-        {"checkpoint": str(run_dir), "envs": a.envs, "iterations": a.iterations,
+        {"checkpoint": rundir.recorded_path(run_dir), "envs": a.envs,
+         "iterations": a.iterations,
          "variants": results}, indent=1))
   return 0
 

@@ -43,7 +43,7 @@ import numpy as np
 from detumble_jax import (control, initial, metrics, model as model_lib, observe,
                           policy as policy_lib, replay, rewards, rows)
 
-BLOCK = 256  # most episodes stepped together: SUMMARY records of 750 steps ~32 MB
+BLOCK = 512  # most episodes stepped together: SUMMARY records of 750 steps ~65 MB
 # The qualitative episode's noise stream; episode streams are [seed, i] with i < 2**32.
 QUALITATIVE_STREAM = 2 ** 32
 # What episodes.npz needs of each episode (metrics.episode_summary's inputs).

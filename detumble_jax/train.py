@@ -449,14 +449,20 @@ def check_device_split(cfg) -> None:
   """ConfigError unless ppo.num_envs and ppo.batch_size divide by the devices that Brax's PPO
   splits them over (every local device of every process), which ppo.train would assert or
   fail to reshape only after compiling."""
-  from detumble_jax import distributed, experiment  # pylint: disable=import-outside-toplevel
-  devices, local = distributed.training_devices(cfg.ppo.get("max_devices_per_host"))
+  from detumble_jax import experiment  # pylint: disable=import-outside-toplevel
+  devices, local = training_devices(cfg)
   for key in ("num_envs", "batch_size"):
     value = cfg.ppo[key]
     if value % devices:
       raise experiment.ConfigError(
           f"ppo.{key}={value} does not divide by the {devices} devices that Brax's PPO "
           f"splits it over ({layout(local)}); use a multiple of {devices}")
+
+
+def training_devices(cfg) -> tuple:
+  """(all devices, local devices) that Brax's PPO splits cfg's envs over."""
+  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
+  return distributed.training_devices(cfg.ppo.get("max_devices_per_host"))
 
 
 def layout(local: int) -> str:
@@ -468,8 +474,7 @@ def layout(local: int) -> str:
 
 def device_line(cfg) -> str:
   """'devices: 2 (1 process x 2 local devices), 4 envs each'."""
-  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
-  devices, local = distributed.training_devices(cfg.ppo.get("max_devices_per_host"))
+  devices, local = training_devices(cfg)
   return f"devices: {devices} ({layout(local)}), {cfg.ppo.num_envs // devices} envs each"
 
 

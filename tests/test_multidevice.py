@@ -54,14 +54,9 @@ def event_files(run) -> list:
   return sorted(run.glob("events.out.tfevents.*"))
 
 
-def layout(tree, prefix="") -> dict:
+def layout(tree) -> dict:
   """{key path: (shape, dtype)} of a params tree."""
-  if isinstance(tree, dict):
-    out = {}
-    for k, v in tree.items():
-      out.update(layout(v, f"{prefix}{k}/"))
-    return out
-  return {prefix.rstrip("/"): (np.shape(tree), np.asarray(tree).dtype)}
+  return {path: (v.shape, v.dtype) for path, v in distributed.flatten(tree).items()}
 
 
 def shard_folders(run) -> set:

@@ -182,43 +182,54 @@ RECORD = ("qpos", "qvel", "actuator_force", "ncon")
 
 
 class Physics:
-  """C MuJoCo for blocks: mujoco.batch.Batch, one simulation and one MjModel per episode.
+  """C MuJoCo for blocks: mujoco.batch.Batch, one simulation per episode, the target's
+  mass, inertia and CoM per simulation (expanded fields of one shared model).
 
   A Batch simulation is a state row loaded into an MjData for each call, so the physics is
   bit for bit that of one MjData per episode (replay.run_episode), at any thread count.
+  Expanded fields, not a model per episode: a model's 60 kB for each of hundreds of
+  episodes pass through the cache on every call, and cost the physics about 15%.
   """
 
   def __init__(self, rp, threads):
     self.rp = rp
     self.threads = max(1, int(threads))
     self.substeps, self.dt = rp.cfg.timing.substeps, rp.cfg.timing.physics_dt
-    self.models = []
+    self.model = copy.copy(rp.model)  # one episode's model at a time (model_of)
     self.scratch = mujoco.MjData(rp.model)
     self._batches = {}
 
   def batch(self, n):
-    """The Batch of n simulations (threads including the caller's), its state bound."""
+    """The Batch of n simulations (threads including the caller's), its state bound and
+    replay.TARGET_FIELDS expanded."""
     if n not in self._batches:
       b = mj_batch.Batch(self.rp.model, n, nthread=self.threads)
       b.bind("qpos"), b.bind("qvel")  # registered here: calls run in another thread
+      for name in replay.TARGET_FIELDS:
+        b.expand(name)
       self._batches[n] = b
     return self._batches[n]
 
+  def model_of(self, batch, b):
+    """The model of episode b of the block (the shared scratch model, overwritten)."""
+    for name in replay.TARGET_FIELDS:
+      getattr(self.model, name)[:] = batch.expand(name)[b]
+    return self.model
+
   def start(self, batch, draws):
-    """Loads a block's draws: each episode's model (set_target) and initial state. Returns
-    the momenta p0, L0 (B, 3) and total masses (B,)."""
-    rp, d, n = self.rp, self.scratch, len(draws)
-    while len(self.models) < n:
-      self.models.append(copy.copy(rp.model))
+    """Loads a block's draws: each episode's target (set_target, into the batch's expanded
+    fields) and initial state. Returns the momenta p0, L0 (B, 3) and total masses (B,)."""
+    rp, m, d, n = self.rp, self.model, self.scratch, len(draws)
+    fields = {name: batch.expand(name) for name in replay.TARGET_FIELDS}
     p0, l0, mass = np.empty((n, 3)), np.empty((n, 3)), np.empty(n)
     for b, draw in enumerate(draws):
-      m = self.models[b]
       replay.set_target(m, rp.idx, rp.nominal_ipos, draw)
+      for name, values in fields.items():
+        values[b] = getattr(m, name)
       replay.initial_data(m, d, rp.idx, rp.nominal_ipos, draw)
       p0[b], l0[b] = replay.momentum(m, d)
       mass[b] = m.body_subtreemass[0]
       mujoco.mj_getState(m, d, batch.state[b], STATE)
-    batch.set_models(self.models[:n])
     return p0, l0, mass
 
   def outputs(self, n):
@@ -237,15 +248,15 @@ class Physics:
                   out={k: v[:len(ids)] for k, v in out.items()})
     return (batch.warning[ids, :, 1] > before).any(axis=-1)
 
-  def momentum(self, b, batch):
+  def momentum(self, batch, b):
     """replay.momentum of episode b of the block at its state."""
-    m = self.models[b]
+    m = self.model_of(batch, b)
     mujoco.mj_setState(m, self.scratch, batch.state[b], STATE)
     return replay.momentum(m, self.scratch)
 
-  def pairs_in_penetration(self, b, qpos):
+  def pairs_in_penetration(self, batch, b, qpos):
     """model.colliding_pairs_cpu of episode b at qpos (its contacts computed afresh)."""
-    m, d = self.models[b], self.scratch
+    m, d = self.model_of(batch, b), self.scratch
     d.qpos[:] = qpos
     mujoco.mj_kinematics(m, d)
     mujoco.mj_collision(m, d)
@@ -409,7 +420,7 @@ class Lane:
     n_col = np.zeros(len(ids))
     start = got["qpos"][:, -2] if self.phys.substeps > 1 else qpos_before
     for i in np.flatnonzero(got["ncon"][:, -1] > 0):
-      n_col[i] = self.phys.pairs_in_penetration(ids[i], start[i])
+      n_col[i] = self.phys.pairs_in_penetration(self.batch, ids[i], start[i])
     return n_col
 
 
@@ -501,7 +512,7 @@ class Engine:
       stable = ~rec["unstable"].any(axis=1)
       p1, l1 = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
       for b in np.flatnonzero(stable):
-        p1[b], l1[b] = phys.momentum(b, batch)
+        p1[b], l1[b] = phys.momentum(batch, b)
     if "reward_terms" in rec:
       rec.update({f"reward/{t}": rec["reward_terms"][..., i] for i, t in enumerate(rewards.TERMS)})
     rec.update(

@@ -22,8 +22,10 @@ vectors', as in arrays.py).
 
 from typing import NamedTuple
 
+import numpy as np
+
 from detumble_jax.arrays import (free_body_velocity, matvec, quat_to_mat, rotated_body_velocity,
-                                 transpose, xp_of)
+                                 sq_norm, transpose, xp_of)
 
 OBS_SIZE = 66
 N_RATES = 18  # obs[0:18]: the base and target velocities and accelerations
@@ -97,20 +99,30 @@ def rate_mask(cfg, xp):
   return xp.asarray([True] * N_RATES + [False] * 14 + [qdot] * 14 + [False] * 20)
 
 
+def _at_rates(x, encode, cfg):
+  """x with encode(x_i, scale_i) at its encoded entries (rate_mask), the others as they are."""
+  xp = xp_of(x)
+  mask, scales = rate_mask(cfg, xp), rate_scales(cfg, xp)
+  if xp is np:  # the encoded entries alone: arcsinh of all 66 costs a block 6 times more
+    at = np.flatnonzero(mask)
+    out = np.array(x, dtype=np.result_type(x, scales))
+    out[..., at] = encode(out[..., at], scales[at])
+    return out
+  return xp.where(mask, encode(x, scales), x)
+
+
 def encode_rates(raw, cfg):
   """The 66-float observation with SI rates as the policy sees it (cfg.observation)."""
   if cfg.observation.rate_encoding == "linear":
     return raw
-  xp = xp_of(raw)
-  return xp.where(rate_mask(cfg, xp), xp.arcsinh(raw / rate_scales(cfg, xp)), raw)
+  return _at_rates(raw, lambda x, scale: xp_of(x).arcsinh(x / scale), cfg)
 
 
 def decode_rates(obs, cfg):
   """The observation with its rates back in SI units (m/s, rad/s, m/s^2, rad/s^2)."""
   if cfg.observation.rate_encoding == "linear":
     return obs
-  xp = xp_of(obs)
-  return xp.where(rate_mask(cfg, xp), xp.sinh(obs) * rate_scales(cfg, xp), obs)
+  return _at_rates(obs, lambda x, scale: xp_of(x).sinh(x) * scale, cfg)
 
 
 def sanitize(obs):
@@ -123,9 +135,8 @@ def implausible(qpos, qvel, kin: Kinematics, idx, term):
   """True where the physics state is non-finite or implausibly fast (term: the limits)."""
   xp = xp_of(qpos, qvel)
   finite = xp.all(xp.isfinite(qpos), axis=-1) & xp.all(xp.isfinite(qvel), axis=-1)
-  sq = lambda v: xp.sum(v * v, axis=-1)
-  speed2 = xp.maximum(sq(kin.v_base), sq(kin.v_deb))
-  rate2 = xp.maximum(sq(kin.w_base), sq(kin.w_deb))
+  speed2 = xp.maximum(sq_norm(kin.v_base), sq_norm(kin.v_deb))
+  rate2 = xp.maximum(sq_norm(kin.w_base), sq_norm(kin.w_deb))
   too_fast = ((speed2 > term.max_body_speed ** 2) | (rate2 > term.max_body_rate ** 2)
               | (xp.max(xp.abs(qvel[..., idx.arm_qvel]), axis=-1) > term.max_joint_speed))
   return ~finite | too_fast

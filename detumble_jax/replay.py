@@ -124,6 +124,10 @@ class Replayer:
                                    self.nominal_ipos + target_com)
 
 
+# The model fields set_target writes.
+TARGET_FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_subtreemass")
+
+
 def set_target(m, idx, nominal_ipos, draw):
   """Writes the draw's target mass, inertia and CoM into the model m, as DetumbleEnv.target_model.
 
@@ -141,12 +145,13 @@ def set_target(m, idx, nominal_ipos, draw):
 def target_params(rp, draw):
   """The model carries the draw's target mass, inertia and CoM (set_target); restored on exit."""
   m = rp.model
-  saved = [np.array(a) for a in (m.body_mass, m.body_inertia, m.body_ipos, m.body_subtreemass)]
+  saved = {name: np.array(getattr(m, name)) for name in TARGET_FIELDS}
   try:
     set_target(m, rp.idx, rp.nominal_ipos, draw)
     yield
   finally:
-    m.body_mass[:], m.body_inertia[:], m.body_ipos[:], m.body_subtreemass[:] = saved
+    for name, values in saved.items():
+      getattr(m, name)[:] = values
 
 
 def initial_data(m, d, idx, nominal_ipos, draw):

@@ -10,7 +10,7 @@ since in newtons the thruster term alone would outweigh the whole detumble rewar
 The system term (system_penalty) is not in the paper; config.py's default weights are 0.
 """
 
-from detumble_jax.arrays import matvec, transpose, xp_of
+from detumble_jax.arrays import matvec, sq_norm, transpose, xp_of
 
 # Bound on each action entry in the penalty terms (unit range): a Gaussian policy's
 # exploration beyond the env's clip to [-1, 1] is still charged, up to 3 times the range,
@@ -21,16 +21,11 @@ TERMS = ("wide", "fine", "qvel", "torque", "jitter", "arms", "thrust", "wheel", 
          "system")
 
 
-def _sq(x):
-  """Squared norm over the last axis."""
-  return xp_of(x).sum(x * x, axis=-1)
-
-
 def detumble_wide(v_b, w_b, v_deb, w_deb, w_v, w_w, sigma_v, sigma_w):
   """r_wide = sum_i w_v exp(-|v_i|^2 / sigma_v) + w_w exp(-|w_i|^2 / sigma_w), i in {b, deb}."""
   xp = xp_of(v_b, w_b, v_deb, w_deb)
-  lin = xp.exp(-_sq(v_b) / sigma_v) + xp.exp(-_sq(v_deb) / sigma_v)
-  ang = xp.exp(-_sq(w_b) / sigma_w) + xp.exp(-_sq(w_deb) / sigma_w)
+  lin = xp.exp(-sq_norm(v_b) / sigma_v) + xp.exp(-sq_norm(v_deb) / sigma_v)
+  ang = xp.exp(-sq_norm(w_b) / sigma_w) + xp.exp(-sq_norm(w_deb) / sigma_w)
   return w_v * lin + w_w * ang
 
 
@@ -68,12 +63,12 @@ def system_penalty(v_c, w_c, w_v_sys, w_w_sys):
 
 def joint_velocity_penalty(qdot, w_qvel):
   """w_qdot * sum qdot^2 (rad/s)."""
-  return w_qvel * _sq(qdot)
+  return w_qvel * sq_norm(qdot)
 
 
 def joint_torque_penalty(tau, w_torque):
   """w_tau * sum tau^2 (N m), the servo torques actually applied."""
-  return w_torque * _sq(tau)
+  return w_torque * sq_norm(tau)
 
 
 def penalty_action(action):
@@ -85,22 +80,22 @@ def penalty_action(action):
 
 def jitter_penalty(action, prev_action, w_jitter):
   """w_jitter * ||a_t - a_{t-1}||^2 over the whole 20-vector."""
-  return w_jitter * _sq(action - prev_action)
+  return w_jitter * sq_norm(action - prev_action)
 
 
 def arm_energy(dq_unit, w_arms):
   """w_arms * sum dq^2, joint deltas in unit range (the command before the env's clip)."""
-  return w_arms * _sq(dq_unit)
+  return w_arms * sq_norm(dq_unit)
 
 
 def thrust_energy(unit_wrench, w_thrust):
   """w_th * sum f_b^2, applied (filtered) thrust as a fraction of f_max."""
-  return w_thrust * _sq(unit_wrench[..., 0:3])
+  return w_thrust * sq_norm(unit_wrench[..., 0:3])
 
 
 def wheel_energy(unit_wrench, w_wheel):
   """w_rt * sum tau_b^2, applied (filtered) wheel torque as a fraction of tau_max."""
-  return w_wheel * _sq(unit_wrench[..., 3:6])
+  return w_wheel * sq_norm(unit_wrench[..., 3:6])
 
 
 def collision_penalty(n_collisions, w_collision):

@@ -392,7 +392,8 @@ def test_engine_counts_the_pairs_in_penetration_as_run_episode(rp_paper):
   target moved at random (many pairs in penetration)."""
   rp = rp_paper
   with episodes.Engine(rp.cfg) as engine:
-    engine.physics.start(engine.physics.batch(1), [rp.nominal(np.zeros(3), np.zeros(3))])
+    batch = engine.physics.batch(1)
+    engine.physics.start(batch, [rp.nominal(np.zeros(3), np.zeros(3))])
     m, d = rp.model, mujoco.MjData(rp.model)
     rng = np.random.default_rng(0)
     counted = []
@@ -402,7 +403,7 @@ def test_engine_counts_the_pairs_in_penetration_as_run_episode(rp_paper):
       d.qpos[rp.idx.target_qpos[:3]] += rng.normal(0.0, 0.3, 3)
       mujoco.mj_forward(m, d)
       counted.append(model_lib.colliding_pairs_cpu(m, d))
-      assert engine.physics.pairs_in_penetration(0, d.qpos) == counted[-1]
+      assert engine.physics.pairs_in_penetration(batch, 0, d.qpos) == counted[-1]
   assert sum(counted) > 50  # the states do collide
 
 

@@ -45,15 +45,11 @@ def matvec(m, v):
   """m v of matrices (..., n, k) and vectors (..., k), broadcast over the leading axes."""
   if m.ndim == 2 and v.ndim == 1:
     return m @ v
-  if xp_of(m, v) is np:  # a block's small products: einsum is 1.5x faster than a matmul stack
-    return np.einsum("...ij,...j->...i", m, v)
   return (m @ v[..., None])[..., 0]
 
 
 def sq_norm(v):
   """|v|^2 over the last axis."""
-  if xp_of(v) is np:  # over a block's short last axis: einsum is 2x faster than a sum
-    return np.einsum("...i,...i->...", v, v)
   return xp_of(v).sum(v * v, axis=-1)
 
 

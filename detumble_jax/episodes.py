@@ -6,14 +6,15 @@ A block's episodes advance one policy step at a time, all together:
                  state rows: StateRows);
   the physics    one mujoco.batch.Batch call: every episode's substeps in C on a pool of
                  threads without the GIL, each episode its own simulation with its own
-                 MjModel (the draw's target mass, inertia and CoM), recording what each
-                 substep computed (the servo forces and rates of the arm work, the
-                 contacts of the collision count);
+                 target mass, inertia and CoM (the draw's, as expanded model fields),
+                 recording what each substep computed (the servo forces and rates of the
+                 arm work, the contacts of the collision count);
   the rest       the shared array functions (control.actuator_controls,
                  observe.read_kinematics / observation / implausible, rewards.reward_terms)
                  on (B, ...) arrays, one call per lane: they broadcast over the leading
                  axis (rows.Block checks, and calls one that does not once per episode).
-A block is split in two lanes: while one lane's physics runs in C, the other's numpy runs.
+A block is split in two lanes: while one lane's physics runs in C, the other's numpy runs;
+in what waiting is left, a Side episode (eval's qualitative one) takes its steps.
 
 Per episode this is replay.run_episode (the reference: one episode in one MjData), with the
 same draws, noise and records: the physics is bit for bit the same (a Batch simulation is
@@ -199,16 +200,16 @@ class Physics:
     self.scratch = mujoco.MjData(rp.model)
     self._batches = {}
 
-  def batch(self, n):
-    """The Batch of n simulations (threads including the caller's), its state bound and
-    replay.TARGET_FIELDS expanded."""
-    if n not in self._batches:
+  def batch(self, n, name="block"):
+    """The Batch of n simulations under name (threads including the caller's), its state
+    bound and replay.TARGET_FIELDS expanded."""
+    if (name, n) not in self._batches:
       b = mj_batch.Batch(self.rp.model, n, nthread=self.threads)
       b.bind("qpos"), b.bind("qvel")  # registered here: calls run in another thread
       for name in replay.TARGET_FIELDS:
         b.expand(name)
-      self._batches[n] = b
-    return self._batches[n]
+      self._batches[name, n] = b
+    return self._batches[name, n]
 
   def model_of(self, batch, b):
     """The model of episode b of the block (the shared scratch model, overwritten)."""
@@ -424,9 +425,10 @@ class Lane:
     return n_col
 
 
-def advance(lanes, steps, submit, bar=None):
+def advance(lanes, steps, submit, bar=None, side=None):
   """Every lane through its steps, one physics step in flight at a time: while one lane's
-  physics runs (submit returns its future), the next lane acts or settles here."""
+  physics runs (submit returns its future), the next lane acts or settles here, and then
+  steps the Side episode side until the physics is done."""
   queue = collections.deque((lane, 0) for lane in lanes)
   running = None  # (lane, step, future)
   while queue or running:
@@ -434,6 +436,8 @@ def advance(lanes, steps, submit, bar=None):
     args = lane.act(k) if lane is not None else None
     finished, running = running, None
     if finished is not None:  # one physics call at a time: a Batch serves one caller
+      while side is not None and not finished[2].done() and side.step():
+        pass
       finished[0].warned = finished[2].result()
     if args is not None:
       running = (lane, k, submit(args))
@@ -480,14 +484,46 @@ class Engine:
       return _called(self.physics.step, args)
     return self._caller.submit(self.physics.step, *args)
 
-  def block(self, draws, noise, make_policy, keep=SUMMARY, bar=None, flight=None):
+  def block(self, draws, noise, make_policy, keep=SUMMARY, bar=None, flight=None, side=None):
     """Episodes of the given draws, (B, T+1, 6) noise and FlightNormals with an episode axis
     (None: replay.zero_flight_normals): their records with an episode axis (those in keep,
     plus the scalars of replay.run_episode).
 
     make_policy() gives one lane's policy; a list of k of them runs k equal groups of
-    consecutive rows, group j under make_policy[j]().
+    consecutive rows, group j under make_policy[j]().  side: a Side episode to step while
+    this thread waits for the block's physics.
     """
+    with replay.quiet_warnings():
+      run = _BlockRun(self, draws, noise, make_policy, keep, flight, "block")
+      advance(run.lanes, run.steps, self._submit, bar, side)
+      return run.finish()
+
+  def side(self, draw, noise, policy, keep=EVERYTHING, flight=None):
+    """A Side: the episode of one draw (noise (T+1, 6), FlightNormals or None) to step in
+    another block's waits; its records are those of one()."""
+    flight = None if flight is None else rows.stack([flight])
+    return Side(self._stepped([draw], np.asarray(noise)[None], lambda: policy, keep, flight))
+
+  def _stepped(self, draws, noise, make_policy, keep, flight):
+    """block() one policy step at a time, its physics on this thread: a generator that
+    yields after each step and returns episode 0's records."""
+    run = _BlockRun(self, draws, noise, make_policy, keep, flight, "side")
+    for k in range(run.steps):
+      lanes = [lane for lane in run.lanes if lane.running]
+      if not lanes:
+        break
+      for lane in lanes:
+        lane.warned = self.physics.step(*lane.act(k))
+        lane.settle(k)
+      yield
+    return episode(run.finish(), 0)
+
+
+class _BlockRun:
+  """One block's episodes on the engine: their records, lanes and loaded simulations (the
+  Batch of its n episodes under name); finish() completes the records once they ran."""
+
+  def __init__(self, engine, draws, noise, make_policy, keep, flight, name):
     makers = list(make_policy) if isinstance(make_policy, (list, tuple)) else [make_policy]
     noise = np.asarray(noise, np.float64)
     n, steps = len(draws), noise.shape[1] - 1
@@ -495,32 +531,66 @@ class Engine:
       raise ValueError(f"noise has shape {noise.shape}, expected {(n, steps + 1, 6)}")
     if flight is None:
       flight = rows.stack([replay.zero_flight_normals(steps)] * n)
-    rp, phys = self.rp, self.physics
-    rec = block_records(n, steps, rp.model.nq, rp.model.nv, keep)
-    stacked = lambda name: np.stack([np.asarray(getattr(d, name), np.float64) for d in draws])
-    com = rp.nominal_ipos + stacked("com")  # the target CoM in its body frame (m)
+    rp, phys = engine.rp, engine.physics
+    self.rp, self.phys, self.draws, self.steps = rp, phys, draws, steps
+    self.rec = block_records(n, steps, rp.model.nq, rp.model.nv, keep)
+    com = rp.nominal_ipos + self.stacked("com")  # the target CoM in its body frame (m)
     # lanes depend on n and the groups only: a row's float32 policy output depends on its batch
     per_group = max(1, LANES // len(makers))
     split = [(make, ix) for make, group in zip(makers, np.array_split(np.arange(n), len(makers)))
              for ix in np.array_split(group, min(per_group, len(group))) if len(ix)]
-    batch = phys.batch(n)
+    self.batch = phys.batch(n, name)
     with replay.quiet_warnings():
-      p0, l0, mass = phys.start(batch, draws)
-      lanes = [Lane(self, batch, ix, noise[ix], rows.row(flight, ix), com[ix], make(), rec)
-               for make, ix in split]
-      advance(lanes, steps, self._submit, bar)
-      stable = ~rec["unstable"].any(axis=1)
-      p1, l1 = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
+      self.p0, self.l0, self.mass = phys.start(self.batch, draws)
+      self.lanes = [Lane(engine, self.batch, ix, noise[ix], rows.row(flight, ix), com[ix],
+                         make(), self.rec) for make, ix in split]
+
+  def stacked(self, name):
+    """(B, ...) float64 array of the draws' field name."""
+    return np.stack([np.asarray(getattr(d, name), np.float64) for d in self.draws])
+
+  def finish(self):
+    """The block's records, final momenta and draws added."""
+    rec, n, phys = self.rec, len(self.draws), self.phys
+    stable = ~rec["unstable"].any(axis=1)
+    p1, l1 = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
+    with replay.quiet_warnings():
       for b in np.flatnonzero(stable):
-        p1[b], l1[b] = phys.momentum(batch, b)
+        p1[b], l1[b] = phys.momentum(self.batch, b)
     if "reward_terms" in rec:
       rec.update({f"reward/{t}": rec["reward_terms"][..., i] for i, t in enumerate(rewards.TERMS)})
     rec.update(
-        time=np.arange(steps + 1) * rp.policy_dt, steps=np.concatenate([x.done for x in lanes]),
-        mass_total=mass, p0=p0, L0=l0, p_final=p1, L_final=l1, v_com_final=p1 / mass[:, None],
-        v0=stacked("v0"), w0=stacked("w0"), target_mass=stacked("mass"),
-        target_inertia=stacked("inertia"), target_com=stacked("com"))
+        time=np.arange(self.steps + 1) * self.rp.policy_dt,
+        steps=np.concatenate([x.done for x in self.lanes]),
+        mass_total=self.mass, p0=self.p0, L0=self.l0, p_final=p1, L_final=l1,
+        v_com_final=p1 / self.mass[:, None], v0=self.stacked("v0"), w0=self.stacked("w0"),
+        target_mass=self.stacked("mass"), target_inertia=self.stacked("inertia"),
+        target_com=self.stacked("com"))
     return rec
+
+
+class Side:
+  """An episode stepped on the caller's thread one policy step at a time (Engine.side), in
+  the moments advance() waits for a block's physics: work for a thread that would be idle."""
+
+  def __init__(self, steps):
+    self._steps, self._result, self.done = steps, None, False
+
+  def step(self) -> bool:
+    """One policy step; False once the episode is done (its records: result())."""
+    if not self.done:
+      with replay.quiet_warnings():
+        try:
+          next(self._steps)
+        except StopIteration as stop:
+          self._result, self.done = stop.value, True
+    return not self.done
+
+  def result(self):
+    """The episode's records, its remaining steps run first."""
+    while self.step():
+      pass
+    return self._result
 
 
 # --- per-episode views and summaries -------------------------------------------------------
@@ -570,10 +640,11 @@ def run(engine, make_policy, episodes, seed, steps, nominal=False, condition=NOM
 
 
 def compare(engine, makers, episodes, seed, steps, nominal=False, condition=NOMINAL,
-            block=BLOCK, bar=None, show_progress=True):
+            block=BLOCK, bar=None, show_progress=True, side=None):
   """episodes.npz's arrays of the protocol's episodes 0..episodes-1 under each policy of
   makers ({name: make_policy}), the same draws for each: {name: arrays}. The policies share
-  blocks (rows in groups), so that one's physics runs while another's numpy does."""
+  blocks (rows in groups), so that one's physics runs while another's numpy does; side: a
+  Side episode stepped in the blocks' waits."""
   names, k = list(makers), len(makers)
   table = {name: ([], []) for name in names}  # summaries, norms
   own = progress(k * episodes, steps, show_progress) if bar is None else contextlib.nullcontext(bar)
@@ -582,7 +653,7 @@ def compare(engine, makers, episodes, seed, steps, nominal=False, condition=NOMI
       inputs = [episode_inputs(engine.rp, seed, i, steps, nominal, condition) for i in ix] * k
       draws, noise = [x.draw for x in inputs], np.stack([x.noise for x in inputs])
       rec = engine.block(draws, noise, [makers[m] for m in names], SUMMARY, bar_,
-                         stacked_flight(inputs))
+                         stacked_flight(inputs), side)
       for j, name in enumerate(names):
         for b in range(j * len(ix), (j + 1) * len(ix)):
           ep = episode(rec, b)
@@ -592,15 +663,13 @@ def compare(engine, makers, episodes, seed, steps, nominal=False, condition=NOMI
 
 
 def protocol(engine, make_policy, episodes, seed, steps, nominal=False, condition=NOMINAL,
-             block=BLOCK, bar=None, show_progress=True):
+             block=BLOCK, bar=None, show_progress=True, side=None):
   """episodes.npz's arrays of the protocol's episodes 0..episodes-1 under one policy."""
   return compare(engine, {"policy": make_policy}, episodes, seed, steps, nominal, condition,
-                 block, bar, show_progress)["policy"]
+                 block, bar, show_progress, side)["policy"]
 
 
 def one(engine, draw, noise, policy, keep=EVERYTHING, flight=None):
   """A single episode's records (by default every one of replay.run_episode); flight its
   FlightNormals (None: zeros)."""
-  flight = None if flight is None else rows.stack([flight])
-  return episode(engine.block([draw], np.asarray(noise)[None], lambda: policy, keep,
-                              flight=flight), 0)
+  return engine.side(draw, noise, policy, keep, flight).result()

@@ -166,11 +166,13 @@ def evaluate(args, s):
   steps, stage = s["steps"], s["staging"]
   workers = min(args.workers, args.episodes)
   with episodes.Engine(s["cfg"], workers) as engine:
-    cols = episodes.protocol(engine, lambda: s["policy"], args.episodes, args.seed, steps,
-                             args.nominal)
-    episodes_wall = time.time() - t0
     draw, noise, flight = episodes.qualitative_inputs(engine.rp, args.seed, steps)
-    ep = episodes.one(engine, draw, noise, s["policy"], flight=flight)
+    # the qualitative episode steps while the protocol's physics runs
+    qualitative = engine.side(draw, noise, s["policy"], flight=flight)
+    cols = episodes.protocol(engine, lambda: s["policy"], args.episodes, args.seed, steps,
+                             args.nominal, side=qualitative)
+    ep = qualitative.result()
+    episodes_wall = time.time() - t0
   report.write_npz(stage / "qualitative.npz", {k: np.asarray(v) for k, v in ep.items()})
   try:
     figs = report.figures(ep, stage)

@@ -432,6 +432,40 @@ def test_block_runs_a_function_on_the_block_only_where_it_broadcasts():
   assert one.broadcasts is None  # a single episode tells nothing
 
 
+class _Lazy:
+  """A future that runs its call when asked for the result, and is never done before."""
+
+  def __init__(self, fn, args):
+    self.fn, self.args = fn, args
+
+  def done(self):
+    return False
+
+  def result(self):
+    return self.fn(*self.args)
+
+
+def test_side_episode_steps_in_the_protocols_waits_and_changes_nothing(rp_paper):
+  """A Side episode (eval's qualitative one) steps while the protocol waits for its physics:
+  it gives the records it gives alone, and the protocol's columns are those without it."""
+  rp, n, steps = rp_paper, 3, 20
+  draw, noise, flight = episodes.qualitative_inputs(rp, 0, steps)
+  with episodes.Engine(rp.cfg, threads=2) as engine:
+    alone = episodes.one(engine, draw, noise, ZeroPolicy(), flight=flight)
+    plain = episodes.protocol(engine, ZeroPolicy, n, 0, steps, show_progress=False)
+    engine._submit = lambda args: _Lazy(engine.physics.step, args)  # every wait is long
+    side = engine.side(draw, noise, ZeroPolicy(), flight=flight)
+    cols = episodes.protocol(engine, ZeroPolicy, n, 0, steps, show_progress=False, side=side)
+    assert side.done  # all its steps taken in the protocol's first wait
+  got = side.result()
+  assert set(got) == set(alone)
+  for k, v in alone.items():
+    np.testing.assert_array_equal(got[k], v, err_msg=k)
+  for k, v in plain.items():
+    np.testing.assert_array_equal(cols[k], v, err_msg=k)
+  assert got["steps"] == steps and np.isfinite(got["qpos"]).all()
+
+
 def test_policies_compared_in_one_block_give_their_own_protocol(rp_paper):
   """episodes.compare runs each policy on the same draws as protocol runs it alone."""
   from detumble_jax.baseline import make_baseline  # pylint: disable=import-outside-toplevel

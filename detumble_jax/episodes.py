@@ -206,8 +206,8 @@ class Physics:
     if (name, n) not in self._batches:
       b = mj_batch.Batch(self.rp.model, n, nthread=self.threads)
       b.bind("qpos"), b.bind("qvel")  # registered here: calls run in another thread
-      for name in replay.TARGET_FIELDS:
-        b.expand(name)
+      for field in replay.TARGET_FIELDS:
+        b.expand(field)
       self._batches[name, n] = b
     return self._batches[name, n]
 

@@ -466,6 +466,20 @@ def test_side_episode_steps_in_the_protocols_waits_and_changes_nothing(rp_paper)
   assert got["steps"] == steps and np.isfinite(got["qpos"]).all()
 
 
+def test_a_blocks_simulations_are_made_once_per_name_and_size(rp_paper):
+  """Physics.batch makes the Batch of a name and size once: the next block of that size
+  reuses it and gives the same records; a Side's Batch is its own."""
+  with episodes.Engine(rp_paper.cfg) as engine:
+    phys = engine.physics
+    assert phys.batch(3) is phys.batch(3)
+    assert phys.batch(1, "side") is phys.batch(1, "side")
+    assert phys.batch(1, "side") is not phys.batch(1)
+    first = episodes.protocol(engine, ZeroPolicy, 3, 0, 10, show_progress=False)
+    again = episodes.protocol(engine, ZeroPolicy, 3, 0, 10, show_progress=False)
+  for k, v in first.items():
+    np.testing.assert_array_equal(again[k], v, err_msg=k)
+
+
 def test_policies_compared_in_one_block_give_their_own_protocol(rp_paper):
   """episodes.compare runs each policy on the same draws as protocol runs it alone."""
   from detumble_jax.baseline import make_baseline  # pylint: disable=import-outside-toplevel

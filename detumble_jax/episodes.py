@@ -521,7 +521,8 @@ class Engine:
 
 class _BlockRun:
   """One block's episodes on the engine: their records, lanes and loaded simulations (the
-  Batch of its n episodes under name); finish() completes the records once they ran."""
+  Batch of its n episodes under name); finish() completes the records once they ran. Made
+  and finished within replay.quiet_warnings (Engine.block, Side.step)."""
 
   def __init__(self, engine, draws, noise, make_policy, keep, flight, name):
     makers = list(make_policy) if isinstance(make_policy, (list, tuple)) else [make_policy]
@@ -540,10 +541,9 @@ class _BlockRun:
     split = [(make, ix) for make, group in zip(makers, np.array_split(np.arange(n), len(makers)))
              for ix in np.array_split(group, min(per_group, len(group))) if len(ix)]
     self.batch = phys.batch(n, name)
-    with replay.quiet_warnings():
-      self.p0, self.l0, self.mass = phys.start(self.batch, draws)
-      self.lanes = [Lane(engine, self.batch, ix, noise[ix], rows.row(flight, ix), com[ix],
-                         make(), self.rec) for make, ix in split]
+    self.p0, self.l0, self.mass = phys.start(self.batch, draws)
+    self.lanes = [Lane(engine, self.batch, ix, noise[ix], rows.row(flight, ix), com[ix],
+                       make(), self.rec) for make, ix in split]
 
   def stacked(self, name):
     """(B, ...) float64 array of the draws' field name."""
@@ -554,9 +554,8 @@ class _BlockRun:
     rec, n, phys = self.rec, len(self.draws), self.phys
     stable = ~rec["unstable"].any(axis=1)
     p1, l1 = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
-    with replay.quiet_warnings():
-      for b in np.flatnonzero(stable):
-        p1[b], l1[b] = phys.momentum(self.batch, b)
+    for b in np.flatnonzero(stable):
+      p1[b], l1[b] = phys.momentum(self.batch, b)
     if "reward_terms" in rec:
       rec.update({f"reward/{t}": rec["reward_terms"][..., i] for i, t in enumerate(rewards.TERMS)})
     rec.update(

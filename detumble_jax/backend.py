@@ -34,3 +34,19 @@ def resolve(impl: str) -> str:
   if impl == "warp" and not warp_installed():
     raise BackendError("solver.impl = 'warp' needs warp-lang (pip install -e '.[gpu]')")
   return impl
+
+
+def device(impl: str):
+  """The device for impl's MJX model and data: the one MJX picks by default (for Warp a CUDA
+  GPU, else JAX's default device), taken from this process's own devices.
+
+  MJX's default, jax.devices()[0], is process 0's device on every process of a distributed
+  run: the other processes' envs would hold arrays they cannot use (Brax's reset fails:
+  "Closing over jax.Array that spans non-addressable (non process local) devices").
+  """
+  import jax  # pylint: disable=import-outside-toplevel
+  from mujoco.mjx._src import io  # pylint: disable=import-outside-toplevel
+  _, default = io._resolve_impl_and_device(impl)  # pylint: disable=protected-access
+  if default.process_index == jax.process_index():
+    return default
+  return jax.local_devices(backend=default.platform)[0]

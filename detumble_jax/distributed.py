@@ -276,33 +276,3 @@ def checkpoints_on_this_process():
     yield
   finally:
     ocp.CheckpointManager = shared
-
-
-# --- MJX on this process's device ---------------------------------------------------------------
-@contextlib.contextmanager
-def mjx_on_this_process():
-  """Within: MJX's put_model, put_data and make_data place on a device of this process.
-
-  Given no device, MJX picks jax.devices()[0], process 0's device on every process: the
-  others' envs would hold arrays they cannot use (Brax's reset fails: "Closing over
-  jax.Array that spans non-addressable (non process local) devices"). Passing
-  device=jax.local_devices()[0] in env.DetumbleEnv would do the same.
-  """
-  import jax  # pylint: disable=import-outside-toplevel
-  from mujoco.mjx._src import io  # pylint: disable=import-outside-toplevel
-  if jax.process_count() == 1:
-    yield
-    return
-  resolve = io._resolve_impl_and_device  # pylint: disable=protected-access
-
-  def local(impl, device=None):
-    impl, device = resolve(impl, device)
-    if device.process_index != jax.process_index():
-      device = jax.local_devices(backend=device.platform)[0]
-    return impl, device
-
-  io._resolve_impl_and_device = local  # pylint: disable=protected-access
-  try:
-    yield
-  finally:
-    io._resolve_impl_and_device = resolve  # pylint: disable=protected-access

@@ -74,7 +74,8 @@ class DetumbleEnv(Env):
     self._mj_model = model_lib.load_model(self._cfg)
     self._idx = model_lib.scene_index(self._mj_model)
     self._impl = backend.resolve(self._cfg.solver.impl)
-    self._mjx_model = mjx.put_model(self._mj_model, impl=self._impl)
+    self._device = backend.device(self._impl)
+    self._mjx_model = mjx.put_model(self._mj_model, impl=self._impl, device=self._device)
     data0 = mujoco.MjData(self._mj_model)
     mujoco.mj_resetDataKeyframe(self._mj_model, data0, self._idx.keyframe)
     mujoco.mj_forward(self._mj_model, data0)
@@ -102,9 +103,10 @@ class DetumbleEnv(Env):
     which leaves those shared buffers unbatched.
     """
     if self._impl == "jax":
-      return mjx.put_data(self._mj_model, data0)
+      return mjx.put_data(self._mj_model, data0, device=self._device)
     s = self._cfg.solver
-    data = mjx.make_data(self._mj_model, impl="warp", naconmax=s.naconmax, njmax=s.njmax)
+    data = mjx.make_data(self._mj_model, impl="warp", device=self._device, naconmax=s.naconmax,
+                         njmax=s.njmax)
     return data.replace(qpos=jp.asarray(data0.qpos), qvel=jp.asarray(data0.qvel),
                         ctrl=jp.asarray(data0.ctrl))
 

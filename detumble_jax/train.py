@@ -408,7 +408,7 @@ def run(args):
   there is nothing); they train it, write nothing and return None.
   """
   from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
-  with distributed.mjx_on_this_process(), distributed.checkpoints_on_this_process():
+  with distributed.checkpoints_on_this_process():
     return follow() if distributed.process_index() != 0 else lead(args)
 
 

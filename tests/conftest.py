@@ -9,7 +9,7 @@ import subprocess
 import sys
 import tempfile
 import threading
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite is compile-bound (tiny batches, MJX programs): XLA:CPU's backend optimisations
@@ -44,48 +44,115 @@ def xla_cache() -> pathlib.Path:
   shutil.rmtree(XLA_CACHE, ignore_errors=True)
 
 
-class Chain:
-  """`python -m` commands run one after another in subprocesses, in a thread of their own.
+class Ran(NamedTuple):
+  """One process of a job, after it ended or was killed at the job's deadline."""
+  pid: int
+  returncode: int
+  stdout: str
+  stderr: str
+  timed_out: bool
 
-  The suite is compile-bound and XLA:CPU compiles mostly on one core: these runs compile
-  on the other core while the tests go on. A failed command stops the chain. The commands
-  write their outputs under `root`, which also holds the chain's log.
+
+class Jobs:
+  """Steps run one after another in a thread of their own. A step launches a job (processes
+  started together, with one deadline) and returns what the tests read; its result or
+  exception is kept for them. kill() ends the running job and skips the steps not begun.
+
+  The suite is compile-bound and XLA:CPU compiles mostly on one core: these jobs compile
+  on the other core while the tests go on. Their outputs, and the log jobs.log, are under
+  root.
   """
 
-  def __init__(self, root: pathlib.Path, commands, env: dict):
-    self.root, self.log, self.env = root, root / "chain.log", env
-    self.commands = list(commands)
-    self.done = [threading.Event() for _ in self.commands]
-    self.returncodes = [None] * len(self.commands)
-    self.proc = None
-    self.stopped = False
+  def __init__(self, root: pathlib.Path, steps: dict):
+    self.root, self.steps = root, steps
+    self.done = {name: threading.Event() for name in steps}
+    self.results, self.errors, self.procs, self.stopped = {}, {}, [], False
+    self.lock = threading.Lock()  # kill() against launch() starting processes
     threading.Thread(target=self._run, daemon=True).start()
 
   def _run(self):
-    with open(self.log, "w") as f:
-      for i, argv in enumerate(self.commands):
-        if not self.stopped:
-          f.write(f"$ python -m {' '.join(argv)}\n")
-          f.flush()
-          self.proc = subprocess.Popen([sys.executable, "-m", *argv], cwd=ROOT, env=self.env,
-                                       stdout=f, stderr=subprocess.STDOUT)
-          self.returncodes[i] = self.proc.wait()
-          self.stopped = self.returncodes[i] != 0
-        self.done[i].set()
+    import time  # pylint: disable=import-outside-toplevel
+    try:
+      with open(self.root / "jobs.log", "w") as log:
+        for name, step in self.steps.items():
+          if self.stopped:
+            break
+          t0 = time.monotonic()
+          try:
+            self.results[name] = step(self)
+          except BaseException as e:  # pylint: disable=broad-except
+            self.errors[name] = e
+          log.write(f"{name}: {time.monotonic() - t0:.1f} s {self.errors.get(name, '')}\n")
+          log.flush()
+          self.done[name].set()
+    finally:
+      for event in self.done.values():  # the skipped steps too: their tests fail, not hang
+        event.set()
 
-  def wait(self, i: int):
-    """Blocks until command i has ended; fails the test unless it and those before it passed."""
-    self.done[i].wait()
-    failed = [j for j in range(i + 1) if self.returncodes[j] != 0]
-    assert not failed, (f"background `python -m {' '.join(self.commands[failed[0]])}` failed:\n"
-                        f"{self.log.read_text()[-3000:]}")
+  def wait(self, name: str):
+    """Step `name`'s result once it has ended; its exception re-raised."""
+    self.done[name].wait()
+    if name in self.errors:
+      raise self.errors[name]
+    assert name in self.results, f"background step {name!r} did not run (the session ended)"
+    return self.results[name]
+
+  def launch(self, name: str, commands, timeout_s: Optional[float]) -> list:
+    """Runs the (argv, cwd, env) commands together: [Ran] in their order, each killed
+    (SIGKILL: JAX's preemption notifier catches SIGTERM) at timeout_s (None: no deadline).
+    Their output is in root/name.i.out and .err."""
+    import time  # pylint: disable=import-outside-toplevel
+    with self.lock:
+      if self.stopped:
+        raise RuntimeError("the session ended")
+      self.procs, files = [], []
+      for i, (argv, cwd, env) in enumerate(commands):
+        out, err = self.root / f"{name}.{i}.out", self.root / f"{name}.{i}.err"
+        with open(out, "w") as o, open(err, "w") as e:
+          self.procs.append(subprocess.Popen(argv, cwd=cwd, env=env, stdout=o, stderr=e))
+        files.append((out, err))
+    procs = self.procs
+    deadline = float("inf") if timeout_s is None else time.monotonic() + timeout_s
+    while (not self.stopped and time.monotonic() < deadline
+           and any(p.poll() is None for p in procs)):
+      time.sleep(0.5)
+    late = [p.poll() is None for p in procs]
+    self._kill(procs)
+    return [Ran(p.pid, p.returncode, o.read_text(), e.read_text(), t)
+            for p, (o, e), t in zip(procs, files, late)]
+
+  @staticmethod
+  def _kill(procs):
+    for p in procs:
+      if p.poll() is None:
+        p.kill()
+        p.wait()
 
   def kill(self):
-    """Ends the running command and skips the rest."""
-    self.stopped = True
-    if self.proc is not None and self.proc.poll() is None:
-      self.proc.kill()
-      self.proc.wait()
+    """Ends the running job and skips the steps not begun."""
+    with self.lock:
+      self.stopped = True
+      self._kill(self.procs)
+
+
+def succeeded(runs) -> list:
+  """runs, once every process exited 0; else RuntimeError with the first failure's stderr."""
+  for r in runs:
+    if r.returncode != 0:
+      why = "killed at its deadline" if r.timed_out else f"exit code {r.returncode}"
+      raise RuntimeError(f"pid {r.pid}: {why}\n{r.stderr[-3000:]}")
+  return runs
+
+
+def module_command(argv, cwd, env) -> tuple:
+  """(argv, cwd, env) of `python -m argv`."""
+  return [sys.executable, "-m", *argv], cwd, env
+
+
+def python_module(jobs: Jobs, name: str, argv, env: dict) -> None:
+  """Runs `python -m argv` in the repository as jobs' job name, without a deadline;
+  RuntimeError (its stderr) unless it exits 0."""
+  succeeded(jobs.launch(name, [module_command(argv, ROOT, env)], None))
 
 
 def selected(request, name: str) -> bool:
@@ -107,24 +174,27 @@ def signal_chain(request, tmp_path_factory):
   if not selected(request, "signal_training"):
     yield None
     return
-  root = tmp_path_factory.mktemp("signal")
   flags = os.environ.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
-  chain = Chain(root, [["tools.signal_check", "--params", str(root / SIGNAL_PARAMS)]],
-                dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip()))
-  yield chain
-  chain.kill()
+  env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
+
+  def signal_training(jobs):
+    params = jobs.root / SIGNAL_PARAMS
+    python_module(jobs, "signal", ["tools.signal_check", "--params", str(params)], env)
+    with open(params, "rb") as f:
+      return pickle.load(f)
+
+  jobs = Jobs(tmp_path_factory.mktemp("signal"), {"signal_training": signal_training})
+  yield jobs
+  jobs.kill()
 
 
 @pytest.fixture(scope="session")
 def signal_training(signal_chain) -> list:
   """[(env_steps, params tree)] of the `signal` training, step 0 first."""
-  signal_chain.wait(0)
-  with open(signal_chain.root / SIGNAL_PARAMS, "rb") as f:
-    return pickle.load(f)
+  return signal_chain.wait("signal_training")
 
 
-SMOKE, KL_PROBE = 0, 1  # the commands of the smoke chain
-SMOKE_RUN, KL_PROBE_JSON = "run", "kl.json"  # their outputs, in the chain's root
+SMOKE_RUN, KL_PROBE_JSON = "run", "kl.json"  # the smoke chain's outputs, in its root
 KL_PROBE_VARIANTS = ("2:1e-6", "2:1e-2")  # minibatches:learning rate, a slow and a fast one
 
 
@@ -138,17 +208,28 @@ def smoke_chain(request, tmp_path_factory, xla_cache):
   if not (selected(request, "smoke_run") or selected(request, "kl_probe_run")):
     yield None
     return
-  root = tmp_path_factory.mktemp("smoke")
-  run = str(root / SMOKE_RUN)
-  commands = [["detumble_jax.train", "--exp", "smoke", "--out", run, "--quiet"],
-              ["tools.kl_probe", "--checkpoint", run, "--envs", "8", "--iterations", "1",
-               "--variant", *KL_PROBE_VARIANTS, "--out", str(root / KL_PROBE_JSON)]]
-  if not selected(request, "kl_probe_run"):
-    commands = commands[:KL_PROBE]
-  assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(xla_cache)  # the chain inherits it
-  chain = Chain(root, commands, dict(os.environ, JAX_PLATFORMS="cpu"))
-  yield chain
-  chain.kill()
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+
+  def smoke_run(jobs):
+    run = jobs.root / SMOKE_RUN
+    python_module(jobs, "smoke", ["detumble_jax.train", "--exp", "smoke", "--out", str(run),
+                                  "--quiet"], env)
+    return run
+
+  def kl_probe_run(jobs):
+    run, out = jobs.wait("smoke_run"), jobs.root / KL_PROBE_JSON
+    python_module(jobs, "kl_probe", ["tools.kl_probe", "--checkpoint", str(run), "--envs", "8",
+                                     "--iterations", "1", "--variant", *KL_PROBE_VARIANTS,
+                                     "--out", str(out)], env)
+    return out
+
+  steps = {"smoke_run": smoke_run}
+  if selected(request, "kl_probe_run"):
+    steps["kl_probe_run"] = kl_probe_run
+  assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(xla_cache)  # the jobs inherit it
+  jobs = Jobs(tmp_path_factory.mktemp("smoke"), steps)
+  yield jobs
+  jobs.kill()
 
 
 @pytest.fixture(scope="session")
@@ -199,15 +280,13 @@ def vreset(env):
 @pytest.fixture(scope="session")
 def smoke_run(smoke_chain) -> pathlib.Path:
   """The run directory of `python -m detumble_jax.train --exp smoke` (a few seconds of PPO)."""
-  smoke_chain.wait(SMOKE)
-  return smoke_chain.root / SMOKE_RUN
+  return smoke_chain.wait("smoke_run")
 
 
 @pytest.fixture(scope="session")
 def kl_probe_run(smoke_chain) -> pathlib.Path:
   """The JSON that `python -m tools.kl_probe` wrote for KL_PROBE_VARIANTS on the smoke run."""
-  smoke_chain.wait(KL_PROBE)
-  return smoke_chain.root / KL_PROBE_JSON
+  return smoke_chain.wait("kl_probe_run")
 
 
 # --- several devices, several processes (test_multidevice.py) --------------------------------
@@ -215,93 +294,6 @@ TWO_DEVICES_FLAG = "--xla_force_host_platform_device_count=2"
 TRAIN_TIMEOUT_S = 1200  # a training job (its processes together), killed beyond it: a hang
 REFUSAL_TIMEOUT_S = 180  # a job refused before it trains
 SMOKE_TRAIN = ["--exp", "smoke", "--out", "run"]  # relative: in each process's own folder
-
-
-class Ran(NamedTuple):
-  """One process of a job, after it ended or was killed at the job's deadline."""
-  pid: int
-  returncode: int
-  stdout: str
-  stderr: str
-  timed_out: bool
-
-
-class Jobs:
-  """Steps run one after another in a thread of their own, like Chain's commands. A step
-  launches a job (processes started together, with one deadline) and returns what the tests
-  read; its result or exception is kept for them. kill() ends the running job and skips the
-  steps not begun.
-  """
-
-  def __init__(self, root: pathlib.Path, steps: dict):
-    self.root, self.steps = root, steps
-    self.done = {name: threading.Event() for name in steps}
-    self.results, self.errors, self.procs, self.stopped = {}, {}, [], False
-    self.lock = threading.Lock()  # kill() against launch() starting processes
-    threading.Thread(target=self._run, daemon=True).start()
-
-  def _run(self):
-    import time  # pylint: disable=import-outside-toplevel
-    try:
-      with open(self.root / "jobs.log", "w") as log:
-        for name, step in self.steps.items():
-          if self.stopped:
-            break
-          t0 = time.monotonic()
-          try:
-            self.results[name] = step(self)
-          except BaseException as e:  # pylint: disable=broad-except
-            self.errors[name] = e
-          log.write(f"{name}: {time.monotonic() - t0:.1f} s {self.errors.get(name, '')}\n")
-          log.flush()
-          self.done[name].set()
-    finally:
-      for event in self.done.values():  # the skipped steps too: their tests fail, not hang
-        event.set()
-
-  def wait(self, name: str):
-    """Step `name`'s result once it has ended; its exception re-raised."""
-    self.done[name].wait()
-    if name in self.errors:
-      raise self.errors[name]
-    assert name in self.results, f"background step {name!r} did not run (the session ended)"
-    return self.results[name]
-
-  def launch(self, name: str, commands, timeout_s: float) -> list:
-    """Runs the (argv, cwd, env) commands together: [Ran] in their order, each killed
-    (SIGKILL: JAX's preemption notifier catches SIGTERM) at timeout_s. Their output is
-    in root/name.i.out and .err."""
-    import time  # pylint: disable=import-outside-toplevel
-    with self.lock:
-      if self.stopped:
-        raise RuntimeError("the session ended")
-      self.procs, files = [], []
-      for i, (argv, cwd, env) in enumerate(commands):
-        out, err = self.root / f"{name}.{i}.out", self.root / f"{name}.{i}.err"
-        with open(out, "w") as o, open(err, "w") as e:
-          self.procs.append(subprocess.Popen(argv, cwd=cwd, env=env, stdout=o, stderr=e))
-        files.append((out, err))
-    procs, deadline = self.procs, time.monotonic() + timeout_s
-    while (not self.stopped and time.monotonic() < deadline
-           and any(p.poll() is None for p in procs)):
-      time.sleep(0.5)
-    late = [p.poll() is None for p in procs]
-    self._kill(procs)
-    return [Ran(p.pid, p.returncode, o.read_text(), e.read_text(), t)
-            for p, (o, e), t in zip(procs, files, late)]
-
-  @staticmethod
-  def _kill(procs):
-    for p in procs:
-      if p.poll() is None:
-        p.kill()
-        p.wait()
-
-  def kill(self):
-    """Ends the running job and skips the steps not begun."""
-    with self.lock:
-      self.stopped = True
-      self._kill(self.procs)
 
 
 def free_port() -> int:
@@ -335,7 +327,7 @@ def cache_entries(root: pathlib.Path) -> list:
 
 def train_command(argv, cwd, env) -> tuple:
   """(argv, cwd, env) of `python -m detumble_jax.train argv`."""
-  return [sys.executable, "-m", "detumble_jax.train", *argv], cwd, env
+  return module_command(["detumble_jax.train", *argv], cwd, env)
 
 
 def two_processes(argv, cwds, env, by_flags=True) -> list:
@@ -370,15 +362,6 @@ def killed_after_first_checkpoint(run: pathlib.Path, dst: pathlib.Path) -> pathl
   return dst
 
 
-def succeeded(runs) -> list:
-  """runs, once every process exited 0; else RuntimeError with the first failure's stderr."""
-  for r in runs:
-    if r.returncode != 0:
-      why = "killed at its deadline" if r.timed_out else f"exit code {r.returncode}"
-      raise RuntimeError(f"pid {r.pid}: {why}\n{r.stderr[-3000:]}")
-  return runs
-
-
 def two_devices_steps(smoke_chain) -> dict:
   """The two-device chain's steps, by the fixture names that test_multidevice.py reads."""
 
@@ -395,8 +378,7 @@ def two_devices_steps(smoke_chain) -> dict:
     """(Ran, run) of the smoke run, killed after its first checkpoint, resumed on 2 devices."""
     if smoke_chain is None:
       raise RuntimeError("the smoke chain was not started")
-    smoke_chain.wait(SMOKE)
-    run = killed_after_first_checkpoint(smoke_chain.root / SMOKE_RUN, jobs.root / "resumed")
+    run = killed_after_first_checkpoint(smoke_chain.wait("smoke_run"), jobs.root / "resumed")
     env = job_env(TWO_DEVICES_FLAG)  # the session's cache: the smoke run's evaluation program
     (ran,) = jobs.launch("resumed", [train_command(["--resume", str(run)], ROOT, env)],
                          TRAIN_TIMEOUT_S)

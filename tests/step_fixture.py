@@ -125,3 +125,14 @@ if __name__ == "__main__":
   _train.set_gpu_xla_flags()
   record()
   print(f"wrote {PATH}")
+
+
+# The smoke run's metrics rows (tests/conftest.py trains it), without the fields that
+# measure time: recorded from `train --exp smoke` under the suite's XLA options.
+SMOKE_ROWS = ROOT / "tests" / "data" / "smoke_rows.json"
+TIME_FIELDS = ("wall", "sps", "time")
+
+
+def timeless(row: dict) -> dict:
+  """A metrics row without the fields that measure time."""
+  return {k: v for k, v in row.items() if not any(t in k for t in TIME_FIELDS)}

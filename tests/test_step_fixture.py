@@ -36,3 +36,13 @@ def test_the_step_reproduces_its_recorded_outputs_bit_for_bit(computed, recorded
   assert keys
   for k in keys:
     np.testing.assert_array_equal(computed[k], recorded[k], err_msg=k)
+
+
+def test_the_smoke_training_reproduces_its_recorded_rows(smoke_run):
+  """Brax's PPO on the env, seed 0: every recorded value of every evaluation row, exactly."""
+  import json  # pylint: disable=import-outside-toplevel
+  recorded = json.loads(step_fixture.SMOKE_ROWS.read_text())
+  rows = [json.loads(line) for line in (smoke_run / "metrics.jsonl").read_text().splitlines()]
+  assert len(rows) == len(recorded)
+  for row, want in zip(rows, recorded):
+    assert {k: row.get(k) for k in want} == want

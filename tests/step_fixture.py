@@ -92,6 +92,35 @@ def replay_part(name, cfg) -> dict:
   return {f"replay/{name}/{k}": np.asarray(ep[k]) for k in REPLAY_KEYS}
 
 
+ENGINE_EPISODES = 4  # a block of episodes, two lanes of two
+ENGINE_STEPS = 30
+# records of the engine's block kept
+ENGINE_KEYS = ("obs", "reward", "reward_terms", "wrench", "action", "qpos", "qvel", "arm_work",
+               "collisions", "unstable", "steps", "p0", "L0", "p_final", "L_final")
+
+
+def engine_part(name, cfg, kind) -> dict:
+  """A block of episodes on the episode engine under cfg, driven by a policy kind
+  (policy.make_policy: 'ppo' is the shipped checkpoint's)."""
+  from detumble_jax import checkpoints, episodes, policy as policy_lib  # pylint: disable=C0415
+  from detumble_jax import rundir  # pylint: disable=import-outside-toplevel
+  mlp = checkpoints.load_policy(rundir.SHIPPED_CHECKPOINT) if kind == "ppo" else None
+  with episodes.Engine(cfg) as engine:
+    inputs = [episodes.episode_inputs(engine.rp, 9, i, ENGINE_STEPS)
+              for i in range(ENGINE_EPISODES)]
+    rec = engine.block([x.draw for x in inputs], [x.noise for x in inputs],
+                       lambda: policy_lib.make_policy(kind, cfg, engine.rp.model, mlp),
+                       episodes.EVERYTHING, flight=episodes.stacked_flight(inputs))
+  return {f"engine/{name}/{k}": np.asarray(rec[k]) for k in ENGINE_KEYS}
+
+
+def engine_cases():
+  """{name: (env config, policy kind)} of the engine part."""
+  cfgs = replay_configs()
+  return {"paper-ppo": (cfgs["paper"], "ppo"), "flight_all-baseline": (cfgs["flight_all"],
+                                                                      "baseline")}
+
+
 def compute(mjx_steps=None) -> dict:
   """Every array of the fixture; mjx_steps {name: (env, jit'd step)} (built when None)."""
   import jax  # pylint: disable=import-outside-toplevel
@@ -106,6 +135,8 @@ def compute(mjx_steps=None) -> dict:
     out.update(mjx_part(name, env, step))
   for name, cfg in replay_configs().items():
     out.update(replay_part(name, cfg))
+  for name, (cfg, kind) in engine_cases().items():
+    out.update(engine_part(name, cfg, kind))
   return out
 
 

@@ -1,6 +1,7 @@
 """The policy step reproduces its recorded outputs exactly (tests/step_fixture.py): the MJX
 env's reset and steps under the default and flight configs, the CPU replayer's episode
-under the paper's env config and every flight condition."""
+under the paper's env config and every flight condition, the episode engine's block under the
+shipped policy and under the flight baseline."""
 
 import jax
 import numpy as np
@@ -26,11 +27,11 @@ def recorded():
 def test_the_fixture_covers_every_part(computed, recorded):
   assert sorted(computed) == sorted(recorded)
   for part in ("mjx/default/6/obs", "mjx/flight/6/info/sensors/0", "replay/paper/obs",
-               "replay/flight_all/obs"):
+               "replay/flight_all/obs", "engine/paper-ppo/obs", "engine/flight_all-baseline/obs"):
     assert part in recorded, part
 
 
-@pytest.mark.parametrize("part", ["mjx/default", "mjx/flight", "replay"])
+@pytest.mark.parametrize("part", ["mjx/default", "mjx/flight", "replay", "engine"])
 def test_the_step_reproduces_its_recorded_outputs_bit_for_bit(computed, recorded, part):
   keys = [k for k in recorded if k.startswith(part + "/")]
   assert keys

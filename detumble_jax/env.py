@@ -12,9 +12,7 @@ import numpy as np
 
 from detumble_jax import actuation, backend, compat
 from detumble_jax import config as config_lib
-from detumble_jax import control, initial, model as model_lib, observe, rewards, sensing
-from detumble_jax.arrays import free_joint_qvel
-from detumble_jax.momentum import system_rate_map
+from detumble_jax import initial, model as model_lib, observe, rewards, sensing, task
 from detumble_jax.metrics import RESIDUALS
 
 compat.ensure_device_put_replicated()  # for Brax's ppo.train on jax >= 0.10
@@ -66,13 +64,42 @@ def warp_collision_counter(pair_table: np.ndarray, npair: int):
   return one_world
 
 
+def reset_normals(rng, k_noise, scene: task.Scene):
+  """(rng, task.Normals, task.EpisodeNormals) that reset_from_draw draws from its keys: the
+  target noise from k_noise; the sensors' and actuators' normals (as flown) from rng's split."""
+  target = jax.random.normal(k_noise, (task.N_TARGET_NORMALS,))
+  if not (scene.sensing or scene.actuation):
+    return rng, task.Normals(target), task.EpisodeNormals()
+  rng, k_episode, k_step, k_actuators = jax.random.split(rng, 4)
+  normals, episode = task.Normals(target), task.EpisodeNormals()
+  if scene.sensing:
+    normals = normals._replace(sensors=jax.random.normal(k_step, (sensing.N_STEP_NORMALS,)))
+    episode = episode._replace(
+        sensors=jax.random.normal(k_episode, (sensing.N_EPISODE_NORMALS,)))
+  if scene.actuation:
+    episode = episode._replace(
+        actuators=jax.random.normal(k_actuators, (actuation.N_EPISODE_NORMALS,)))
+  return rng, normals, episode
+
+
+def step_normals(rng, scene: task.Scene):
+  """(rng, task.Normals) that step draws for the observation after the step."""
+  if not scene.sensing:
+    rng, k_noise = jax.random.split(rng)
+    return rng, task.Normals(jax.random.normal(k_noise, (task.N_TARGET_NORMALS,)))
+  rng, k_noise, k_sensor = jax.random.split(rng, 3)
+  return rng, task.Normals(jax.random.normal(k_noise, (task.N_TARGET_NORMALS,)),
+                           jax.random.normal(k_sensor, (sensing.N_STEP_NORMALS,)))
+
+
 class DetumbleEnv(Env):
   """Dual-arm servicer holding a tumbling target; the policy drives the system to rest."""
 
   def __init__(self, config=None):
     self._cfg = frozen(config)
     self._mj_model = model_lib.load_model(self._cfg)
-    self._idx = model_lib.scene_index(self._mj_model)
+    self._scene = task.Scene.from_model(self._mj_model, self._cfg)
+    self._idx = self._scene.idx
     self._impl = backend.resolve(self._cfg.solver.impl)
     self._device = backend.device(self._impl)
     self._mjx_model = mjx.put_model(self._mj_model, impl=self._impl, device=self._device)
@@ -80,20 +107,10 @@ class DetumbleEnv(Env):
     mujoco.mj_resetDataKeyframe(self._mj_model, data0, self._idx.keyframe)
     mujoco.mj_forward(self._mj_model, data0)
     self._data0 = self._initial_mjx_data(data0)
-    self._key_qpos = np.array(data0.qpos)
-    self._key_ctrl = np.array(data0.ctrl)
-    self._nominal_inertia = model_lib.nominal_target_inertia(self._mj_model)
-    self._nominal_ipos = np.array(self._mj_model.body_ipos[self._idx.target_body])
-    self._base_com = model_lib.base_com(self._mj_model)
-    self._system_rate_map = system_rate_map(self._mj_model)
     self._pair_table = model_lib.pair_lookup(self._mj_model)
     self._warp_collisions = warp_collision_counter(self._pair_table, len(self._idx.pair_geoms))
     self._broadphase_groups = model_lib.broadphase_groups(self._mj_model)
     self._subtree_masses = model_lib.subtree_mass_map(self._mj_model, self._idx.target_body)
-    # sensors and actuators as flown (config sensing, actuation): off, reset and step are
-    # Table I's, key for key
-    self._sensing = sensing.active(self._cfg)
-    self._actuation = actuation.active(self._cfg)
 
   def _initial_mjx_data(self, data0: mujoco.MjData) -> mjx.Data:
     """MJX data of the C state data0 for this implementation.
@@ -117,7 +134,7 @@ class DetumbleEnv(Env):
 
   @property
   def action_size(self) -> int:
-    return control.N_JOINTS + control.N_WRENCH
+    return task.ACTION_SIZE
 
   @property
   def backend(self) -> str:
@@ -134,6 +151,11 @@ class DetumbleEnv(Env):
   @property
   def index(self) -> model_lib.SceneIndex:
     return self._idx
+
+  @property
+  def scene(self) -> task.Scene:
+    """The statics the policy step reads (task.Scene)."""
+    return self._scene
 
   @property
   def data_template(self) -> mjx.Data:
@@ -155,109 +177,62 @@ class DetumbleEnv(Env):
     rng, k_draw, k_noise = jax.random.split(rng, 3)
     level = initial.curriculum_level(progress, self._cfg)
     u = jax.random.uniform(k_draw, (initial.N_UNIFORMS,))
-    draw = initial.draw_target(u, level, self._nominal_inertia, self._cfg)
+    draw = initial.draw_target(u, level, self._scene.nominal_inertia, self._cfg)
     return self.reset_from_draw(rng, draw, progress, level, k_noise)
 
   def reset_from_draw(self, rng, draw: initial.TargetDraw, progress, level, k_noise) -> State:
     """The state at the capture keyframe with the given target draw."""
+    scene = self._scene
     data = self.initial_data(draw)
-    kin = self._kinematics(data, draw.com)
-    zeros_action = jp.zeros(self.action_size)
-    noise = jax.random.normal(k_noise, (6,))
+    kin = task.kinematics(scene, data.qpos, data.qvel, draw.com)
+    rng, normals, episode = reset_normals(rng, k_noise, scene)
+    obs, carry = task.begin(scene, kin, normals, episode, self._cfg)
     info = {
         "rng": rng,
         "progress": jp.asarray(progress, jp.int32),
         "t": jp.zeros((), jp.int32),
-        "prev_action": zeros_action,
-        "unit_wrench": jp.zeros(control.N_WRENCH),
-        "base_twist": jp.concatenate([kin.v_base, kin.w_base]),
+        **task.carry_fields(carry),
         "target_mass": jp.asarray(draw.mass, jp.float32),
         "target_inertia": jp.asarray(draw.inertia, jp.float32),
         "target_com": jp.asarray(draw.com, jp.float32),
     }
-    if self._sensing or self._actuation:
-      rng, k_sensor_episode, k_sensor_step, k_actuator = jax.random.split(rng, 4)
-      info["rng"] = rng
-    if self._actuation:
-      info.update(self._actuator_info(k_actuator))
-    if self._sensing:
-      meas, info["sensors"] = sensing.first_measurement(
-          kin, jax.random.normal(k_sensor_episode, (sensing.N_EPISODE_NORMALS,)),
-          jax.random.normal(k_sensor_step, (sensing.N_STEP_NORMALS,)), noise, self._cfg)
-      obs = observe.measured_observation(meas, zeros_action, self._cfg)
-    else:
-      obs = observe.observation(kin, jp.zeros(6), noise, zeros_action, self._cfg)
     metrics = {k: jp.zeros(()) for k in METRIC_KEYS}
     metrics["curriculum_level"] = jp.asarray(level, jp.float32)
-    return State(data, observe.sanitize(obs), jp.zeros(()), jp.zeros(()), metrics, info)
-
-  def _actuator_info(self, key) -> dict:
-    """state.info of the actuators as flown at reset: the episode's errors, no command yet."""
-    unit = jax.random.normal(key, (actuation.N_EPISODE_NORMALS,))
-    delay = jp.zeros((self._cfg.actuation.wrench_delay_steps, control.N_WRENCH))
-    return {"actuators": actuation.actuator_draw(unit, self._cfg), "wrench_delay": delay}
+    return State(data, obs, jp.zeros(()), jp.zeros(()), metrics, info)
 
   def step(self, state: State, action: jax.Array) -> State:
-    """One 50 Hz policy step: servo targets and filtered wrench, 4 physics substeps.
-
-    The energy terms of the reward charge the unit wrench that acts over the step: the
-    filtered command, or with cfg.actuation on the modulated, delayed one.
-    """
-    cfg, idx, info = self._cfg, self._idx, state.info
+    """One 50 Hz policy step (task.actuate, 4 physics substeps, task.settle)."""
+    cfg, scene, info = self._cfg, self._scene, state.info
     data = state.pipeline_state
-    flight = {}  # the info of the sensors and actuators as flown
-    if self._actuation:
-      ctrl, unit_wrench, applied, flight["wrench_delay"] = control.flight_actuator_controls(
-          data.qpos[idx.arm_qpos], action, info["unit_wrench"], info["wrench_delay"],
-          info["actuators"], cfg)
-    else:
-      ctrl, unit_wrench = control.actuator_controls(
-          data.qpos[idx.arm_qpos], action, info["unit_wrench"], cfg)
-      applied = unit_wrench
+    ctrl, applied, carry = task.actuate(scene, data.qpos[scene.idx.arm_qpos], action,
+                                        task.carry_of(info), cfg)
     data = data.replace(ctrl=ctrl)
     sys = self.target_model(info["target_mass"], info["target_inertia"], info["target_com"])
     data = jax.lax.fori_loop(0, cfg.timing.substeps, lambda _, d: mjx.step(sys, d), data)
 
-    kin = self._kinematics(data, info["target_com"])
-    a = jp.clip(action, -1.0, 1.0)
+    kin = task.kinematics(scene, data.qpos, data.qvel, info["target_com"])
     n_collisions = self.count_collisions(data)
-    terms = rewards.reward_terms(kin, data.actuator_force[idx.servo_actuators], action,
-                                 info["prev_action"], applied, n_collisions, cfg.reward,
-                                 jp.asarray(self._system_rate_map, jp.float32))
-    bad = observe.implausible(data.qpos, data.qvel, kin, idx, cfg.termination)
-    if self._sensing:
-      rng, k_noise, k_sensor = jax.random.split(info["rng"], 3)
-      noise = jax.random.normal(k_noise, (6,))
-      meas, flight["sensors"] = sensing.measure(
-          kin, info["sensors"], jax.random.normal(k_sensor, (sensing.N_STEP_NORMALS,)), noise, cfg)
-      obs = observe.sanitize(observe.measured_observation(meas, a, cfg))
-    else:
-      rng, k_noise = jax.random.split(info["rng"])
-      noise = jax.random.normal(k_noise, (6,))
-      obs = observe.sanitize(observe.observation(kin, info["base_twist"], noise, a, cfg))
-    reward = jp.where(bad, 0.0, rewards.total_reward(terms))
-
+    rng, normals = step_normals(info["rng"], scene)
+    out = task.settle(scene, kin, data.actuator_force[scene.idx.servo_actuators], n_collisions,
+                      data.qpos, data.qvel, action, applied, carry, normals, cfg)
     t = info["t"] + 1
     progress = info["progress"] + 1
-    info = {**info, "rng": rng, "progress": progress, "t": t, "prev_action": action,
-            "unit_wrench": unit_wrench, "base_twist": jp.concatenate([kin.v_base, kin.w_base]),
-            **flight}
+    info = {**info, "rng": rng, "progress": progress, "t": t, **task.carry_fields(out.carry)}
     # merged, so keys a wrapper added at reset (Brax's eval 'reward') keep the structure
-    metrics = {**state.metrics, **self._metrics(terms, kin, n_collisions, bad, t, progress, data)}
-    return state.replace(pipeline_state=data, obs=obs, reward=reward,
-                         done=bad.astype(jp.float32), metrics=metrics, info=info)
+    metrics = {**state.metrics,
+               **self._metrics(out.terms, kin, n_collisions, out.bad, t, progress, data)}
+    return state.replace(pipeline_state=data, obs=out.obs, reward=out.reward,
+                         done=out.bad.astype(jp.float32), metrics=metrics, info=info)
 
   # --- physics helpers ----------------------------------------------------------------
   def initial_data(self, draw: initial.TargetDraw) -> mjx.Data:
     """MJX data at the keyframe, the target moving with draw.v0, draw.w0 (world, at its CoM)."""
-    idx = self._idx
-    qpos = jp.asarray(self._key_qpos)
-    quat = qpos[idx.target_qpos[3:7]]
-    qvel6 = free_joint_qvel(jp.asarray(draw.v0), jp.asarray(draw.w0), quat,
-                            jp.asarray(self._nominal_ipos) + draw.com)
-    qvel = jp.zeros(self._mj_model.nv).at[idx.target_qvel].set(qvel6)
+    scene = self._scene
+    qpos = jp.asarray(scene.key_qpos)
+    qvel6 = task.target_qvel(scene, qpos, jp.asarray(draw.v0), jp.asarray(draw.w0), draw.com)
+    qvel = jp.zeros(self._mj_model.nv).at[scene.idx.target_qvel].set(qvel6)
     return self._data0.replace(
-        qpos=qpos, qvel=qvel, ctrl=jp.asarray(self._key_ctrl),
+        qpos=qpos, qvel=qvel, ctrl=jp.asarray(scene.key_ctrl),
         qacc_warmstart=jp.zeros(self._mj_model.nv), time=jp.zeros(()))
 
   def target_model(self, mass, inertia, com) -> mjx.Model:
@@ -271,7 +246,7 @@ class DetumbleEnv(Env):
     return m.replace(
         body_mass=m.body_mass.at[t].set(mass),
         body_inertia=m.body_inertia.at[t].set(inertia),
-        body_ipos=m.body_ipos.at[t].set(jp.asarray(self._nominal_ipos) + com),
+        body_ipos=m.body_ipos.at[t].set(jp.asarray(self._scene.nominal_ipos) + com),
         body_subtreemass=jp.asarray(base) + jp.asarray(per_kg) * mass)
 
   def count_collisions(self, data: mjx.Data) -> jax.Array:
@@ -298,10 +273,9 @@ class DetumbleEnv(Env):
     return jp.asarray(model_lib.broadphase_overflow(
         gaps, self._broadphase_groups, self._cfg.solver.max_geom_pairs, jp), jp.float32)
 
-  def _kinematics(self, data, target_com):
-    """True kinematics of an MJX state."""
-    return observe.read_kinematics(data.qpos, data.qvel, self._idx, jp.asarray(self._base_com),
-                                   jp.asarray(self._nominal_ipos) + target_com)
+  def kinematics(self, data, target_com) -> observe.Kinematics:
+    """True kinematics of an MJX state; target_com the episode's CoM offset (m, target frame)."""
+    return task.kinematics(self._scene, data.qpos, data.qvel, target_com)
 
   def _metrics(self, terms, kin, n_collisions, bad, t, progress, data):
     """Metrics under the keys fixed at reset (METRIC_KEYS); non-finite values read 0."""

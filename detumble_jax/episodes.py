@@ -9,10 +9,9 @@ A block's episodes advance one policy step at a time, all together:
                  target mass, inertia and CoM (the draw's, as expanded model fields),
                  recording what each substep computed (the servo forces and rates of the
                  arm work, the contacts of the collision count);
-  the rest       the shared array functions (control.actuator_controls,
-                 observe.read_kinematics / observation / implausible, rewards.reward_terms)
-                 on (B, ...) arrays, one call per lane: they broadcast over the leading
-                 axis (rows.Block checks, and calls one that does not once per episode).
+  the rest       the policy step of task.py (begin, actuate, settle) on (B, ...) arrays,
+                 one call per lane: it broadcasts over the leading axis (rows.Block
+                 checks, and calls a function that does not once per episode).
 A block is split in two lanes: while one lane's physics runs in C, the other's numpy runs;
 in what waiting is left, a Side episode (eval's qualitative one) takes its steps.
 
@@ -25,7 +24,7 @@ results do not depend on the number of threads (the blocks and lanes depend on t
 of episodes only).
 
 An episode goes unstable as in run_episode: MuJoCo warned of a bad state (it resets the
-state, and the batch stops that simulation), or observe.implausible. The step that went bad
+state, and the batch stops that simulation), or task.settle finds it implausible. The step that went bad
 keeps its action, wrench and a zero reward; its physics records are NaN.
 """
 
@@ -41,8 +40,8 @@ import mujoco
 from mujoco import batch as mj_batch
 import numpy as np
 
-from detumble_jax import (control, initial, metrics, model as model_lib, observe,
-                          policy as policy_lib, replay, rewards, rows)
+from detumble_jax import (control, initial, metrics, model as model_lib, policy as policy_lib,
+                          replay, rewards, rows, task)
 
 BLOCK = 512  # most episodes stepped together: SUMMARY records of 750 steps ~65 MB
 # The qualitative episode's noise stream; episode streams are [seed, i] with i < 2**32.
@@ -83,10 +82,10 @@ NOMINAL = Condition()
 
 class Inputs(NamedTuple):
   """What an episode draws: its target, the target estimate's (steps+1, 6) noise and the
-  sensors' and actuators' replay.FlightNormals (used where the config has them)."""
+  sensors' and actuators' task.FlightNormals (used where the config has them)."""
   draw: initial.TargetDraw
   noise: np.ndarray
-  flight: replay.FlightNormals
+  flight: task.FlightNormals
 
 
 def episode_inputs(rp, seed, i, steps, nominal=False, condition=NOMINAL) -> Inputs:
@@ -98,7 +97,7 @@ def episode_inputs(rp, seed, i, steps, nominal=False, condition=NOMINAL) -> Inpu
     draw = rp.nominal(draw.v0, draw.w0)
   noise = rng.standard_normal((steps + 1, 6))
   draw = condition.target(draw, rng, rp.nominal_inertia)
-  return Inputs(draw, noise, replay.flight_normals(rng, steps))
+  return Inputs(draw, noise, task.flight_normals(rng, steps))
 
 
 def qualitative_inputs(rp, seed, steps) -> Inputs:
@@ -107,10 +106,10 @@ def qualitative_inputs(rp, seed, steps) -> Inputs:
   draw = rp.nominal(np.full(3, ini.v_max), np.full(3, ini.w_max))
   rng = np.random.default_rng([seed, QUALITATIVE_STREAM])
   noise = rng.standard_normal((steps + 1, 6))
-  return Inputs(draw, noise, replay.flight_normals(rng, steps))
+  return Inputs(draw, noise, task.flight_normals(rng, steps))
 
 
-def stacked_flight(inputs) -> replay.FlightNormals:
+def stacked_flight(inputs) -> task.FlightNormals:
   """The FlightNormals of a list of Inputs, with an episode axis."""
   return rows.stack([x.flight for x in inputs])
 
@@ -227,7 +226,7 @@ class Physics:
       replay.set_target(m, rp.idx, rp.nominal_ipos, draw)
       for name, values in fields.items():
         values[b] = getattr(m, name)
-      replay.initial_data(m, d, rp.idx, rp.nominal_ipos, draw)
+      replay.initial_data(m, d, rp.scene, draw)
       p0[b], l0[b] = replay.momentum(m, d)
       mass[b] = m.body_subtreemass[0]
       mujoco.mj_getState(m, d, batch.state[b], STATE)
@@ -275,29 +274,17 @@ def arm_work(qvel_before, got, idx, dt):
 
 # --- the shared array functions on blocks ----------------------------------------------------
 class Shared:
-  """The env step's array functions of one env config, each on a block (rows.Block)."""
+  """The policy step's functions (task.py) of one env config, each on a block (rows.Block)."""
 
   def __init__(self, rp):
-    cfg, idx = rp.cfg, rp.idx
-    # (ctrl, unit wrench, the unit wrench acting, actuator state): replay.controls
-    self.controls = rows.Block(lambda q, a, w, acts: replay.controls(rp, q, a, w, acts))
-    self.kinematics = rows.Block(lambda qpos, qvel, com: observe.read_kinematics(
-        qpos, qvel, idx, rp.base_com, com))
-    self.terms = rows.Block(lambda kin, tau, a, prev, w, n: rewards.reward_terms(
-        kin, tau, a, prev, w, n, cfg.reward, rp.system_rate_map))
-    self.implausible = rows.Block(lambda qpos, qvel, kin: observe.implausible(
-        qpos, qvel, kin, idx, cfg.termination))
-    # (observation, sensor state): replay.first_observation and next_observation
-    self.first_observation = rows.Block(lambda kin, noise, episode_unit, step_unit: (
-        replay.first_observation(rp, kin, noise, episode_unit, step_unit)))
-    self.next_observation = rows.Block(lambda kin, twist, sensors, noise, step_unit, a: (
-        replay.next_observation(rp, kin, twist, sensors, noise, step_unit, a)))
-    self.first_actuators = rows.Block(lambda unit: replay.first_actuators(rp, unit))
-
-
-def twist(kin):
-  """(L, 6) world-frame base twist (v_b, w_b)."""
-  return np.concatenate([kin.v_base, kin.w_base], axis=-1)
+    cfg, scene = rp.cfg, rp.scene
+    self.kinematics = rows.Block(lambda qpos, qvel, com: task.kinematics(scene, qpos, qvel, com))
+    self.begin = rows.Block(lambda kin, normals, episode: task.begin(scene, kin, normals,
+                                                                     episode, cfg))
+    # (ctrl, the unit wrench acting, Carry)
+    self.actuate = rows.Block(lambda q, a, carry: task.actuate(scene, q, a, carry, cfg))
+    self.settle = rows.Block(lambda kin, tau, n, qpos, qvel, a, applied, carry, normals, bad: (
+        task.settle(scene, kin, tau, n, qpos, qvel, a, applied, carry, normals, cfg, bad)))
 
 
 # --- records ------------------------------------------------------------------------------
@@ -334,25 +321,20 @@ class Lane:
   def __init__(self, engine, batch, ids, noise, flight, com, policy, rec):
     phys, fn, rp = engine.physics, engine.shared, engine.rp
     self.phys, self.fn, self.rp, self.batch, self.rec = phys, fn, rp, batch, rec
-    self.ids, self.noise, self.com = ids, noise, com
+    self.ids, self.noise, self.flight, self.com = ids, noise, flight, com
     n, self.steps = len(ids), noise.shape[1] - 1
     self.policy = lane_policy(policy, n)
-    self.sensor_steps = flight.sensor_steps  # (n, steps + 1, sensing.N_STEP_NORMALS)
     qpos, qvel = self._state(ids)
     kin = fn.kinematics(qpos, qvel, com)
-    self.prev_action = np.zeros((n, control.N_JOINTS + control.N_WRENCH))
-    self.unit_wrench = np.zeros((n, control.N_WRENCH))
-    self.base_twist = twist(kin)
-    # the sensors' and actuators' states as flown (None where the config has none)
-    self.obs, self.sensors = fn.first_observation(kin, noise[:, 0], flight.sensor_episode,
-                                                  flight.sensor_steps[:, 0])
-    self.actuators = fn.first_actuators(flight.actuators)
+    # the carried state (task.Carry) of each episode: one row per episode
+    self.obs, self.carry = fn.begin(kin, task.step_normals(noise, flight, 0),
+                                    task.episode_normals(flight))
     store(rec, ids, 0, state_values(qpos, qvel, kin, self.obs))
     self.done = np.full(n, self.steps)
     self.live = np.arange(n)  # lane-local indices of the running episodes
     self.out = phys.outputs(n)
     self.warned = None  # the last step's verdict of Physics.step
-    self.pending = None  # step k's action, controls, wrench state and starting rates
+    self.pending = None  # step k's action, controls, acting wrench, Carry and starting rates
 
   def __len__(self):
     return len(self.ids)
@@ -370,16 +352,15 @@ class Lane:
     live = self.live
     qpos, qvel = self._state(self.ids[live])
     action = np.asarray(self.policy(self.obs[live], live), np.float64)
-    ctrl, wrench, applied, actuators = self.fn.controls(
-        qpos[:, self.rp.idx.arm_qpos], action, self.unit_wrench[live],
-        rows.row(self.actuators, live))
-    self.pending = (action, ctrl, wrench, applied, actuators, qpos, qvel)
+    ctrl, applied, carry = self.fn.actuate(qpos[:, self.rp.idx.arm_qpos], action,
+                                           rows.row(self.carry, live))
+    self.pending = (action, ctrl, applied, carry, qpos, qvel)
     return self.batch, self.ids[live], ctrl, self.out
 
   def settle(self, k):
-    """Step k's physics done: kinematics, reward, unstable check, observation, records."""
+    """Step k's physics done: task.settle (reward, unstable check, observation), records."""
     phys, fn, live = self.phys, self.fn, self.live
-    action, ctrl, wrench, applied, actuators, qpos_before, qvel_before = self.pending
+    action, ctrl, applied, carry, qpos_before, qvel_before = self.pending
     ids = self.ids[live]
     got = {name: v[:len(live)] for name, v in self.out.items()}
     sim_bad = self.warned
@@ -387,29 +368,24 @@ class Lane:
     kin = fn.kinematics(qpos, qvel, self.com[live])
     tau = got["actuator_force"][:, -1, self.rp.idx.servo_actuators]
     n_col = self._collisions(ids, got, qpos_before)
-    terms = fn.terms(kin, tau, action, self.prev_action[live], applied, n_col)
-    bad = sim_bad | fn.implausible(qpos, qvel, kin)
-    obs, sensors = fn.next_observation(kin, self.base_twist[live], rows.row(self.sensors, live),
-                                       self.noise[live, k + 1], self.sensor_steps[live, k + 1],
-                                       np.clip(action, -1.0, 1.0))
+    normals = task.Normals(self.noise[live, k + 1], self.flight.sensor_steps[live, k + 1])
+    out = fn.settle(kin, tau, n_col, qpos, qvel, action, applied, carry, normals, sim_bad)
     physical = {"joint_torque": tau, "collisions": n_col,
                 "arm_work": arm_work(qvel_before, got, self.rp.idx, phys.dt),
-                "reward_terms": np.stack([terms[t] for t in rewards.TERMS], axis=-1)}
+                "reward_terms": np.stack([out.terms[t] for t in rewards.TERMS], axis=-1)}
     if sim_bad.any():
       for v in physical.values():  # MuJoCo reset these episodes' state: no physics to record
         v[sim_bad] = np.nan
     store(self.rec, ids, k, {"action": action, "wrench": ctrl[:, control.N_JOINTS:],
-                             "reward": np.where(bad, 0.0, rewards.total_reward(terms)),
-                             **physical})
-    state, kept = state_values(qpos, qvel, kin, obs), ids
+                             "reward": out.reward, **physical})
+    state, kept = state_values(qpos, qvel, kin, out.obs), ids
     if sim_bad.any():  # no state after a reset
       ok = ~sim_bad
       state, kept = {name: v[ok] for name, v in state.items()}, ids[ok]
     store(self.rec, kept, k + 1, state)
-    self.obs[live], self.prev_action[live], self.unit_wrench[live] = obs, action, wrench
-    rows.put(self.sensors, live, sensors)
-    rows.put(self.actuators, live, actuators)
-    self.base_twist[live] = twist(kin)
+    self.obs[live] = out.obs
+    rows.put(self.carry, live, out.carry)
+    bad = out.bad
     if bad.any():
       self.rec["unstable"][ids[bad], k] = True
       self.done[live[bad]] = k + 1
@@ -486,7 +462,7 @@ class Engine:
 
   def block(self, draws, noise, make_policy, keep=SUMMARY, bar=None, flight=None, side=None):
     """Episodes of the given draws, (B, T+1, 6) noise and FlightNormals with an episode axis
-    (None: replay.zero_flight_normals): their records with an episode axis (those in keep,
+    (None: task.zero_flight_normals): their records with an episode axis (those in keep,
     plus the scalars of replay.run_episode).
 
     make_policy() gives one lane's policy; a list of k of them runs k equal groups of
@@ -531,11 +507,11 @@ class _BlockRun:
     if noise.shape != (n, steps + 1, 6):
       raise ValueError(f"noise has shape {noise.shape}, expected {(n, steps + 1, 6)}")
     if flight is None:
-      flight = rows.stack([replay.zero_flight_normals(steps)] * n)
+      flight = rows.stack([task.zero_flight_normals(steps)] * n)
     rp, phys = engine.rp, engine.physics
     self.rp, self.phys, self.draws, self.steps = rp, phys, draws, steps
     self.rec = block_records(n, steps, rp.model.nq, rp.model.nv, keep)
-    com = rp.nominal_ipos + self.stacked("com")  # the target CoM in its body frame (m)
+    com = self.stacked("com")  # the draws' CoM offsets (m, target frame)
     # lanes depend on n and the groups only: a row's float32 policy output depends on its batch
     per_group = max(1, LANES // len(makers))
     split = [(make, ix) for make, group in zip(makers, np.array_split(np.arange(n), len(makers)))

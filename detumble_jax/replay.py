@@ -3,10 +3,9 @@
 run_episode plays one episode in one MjData: the reference that the episode engine
 (episodes.py, which steps blocks of episodes together) is tested against.
 
-One policy step is DetumbleEnv.step: actuator_controls, substeps mj_step, read_kinematics,
-reward_terms, the unstable check and observation, all the same array functions; with the
-config's sensing and actuation as flown, sensing.measure and control.flight_actuator_controls
-as in the env, their random numbers from the episode's FlightNormals. The state
+One policy step is DetumbleEnv.step: task.actuate, the substeps in mj_step, task.settle
+(task.py, the step written once), with the random numbers of the sensors and actuators as
+flown from the episode's FlightNormals. The state
 starts as DetumbleEnv.reset_from_draw: the capture keyframe, the target moving with the
 draw's v0, w0 (world, at its CoM) and carrying the draw's mass, inertia and CoM.
 
@@ -16,16 +15,14 @@ stop are NaN.
 """
 
 import contextlib
-import math
 import types
-from typing import NamedTuple
 
 import mujoco
 import numpy as np
 
-from detumble_jax import actuation, control, initial, model as model_lib, observe, rewards, sensing
-from detumble_jax.arrays import free_joint_qvel
-from detumble_jax.momentum import system_rate_map
+from detumble_jax import control, initial, model as model_lib, observe, rewards, task
+# an episode's random normals of the sensors and actuators as flown (task.py's layout)
+from detumble_jax.task import FlightNormals, flight_normals, zero_flight_normals  # noqa: F401
 
 # MuJoCo resets the data (and warns) on a non-finite or huge qpos/qvel/qacc or ctrl;
 # any of these in an episode marks it unstable, as a NaN state would in MJX.
@@ -69,44 +66,23 @@ def quiet_warnings():
     mujoco.set_mju_user_warning(old)
 
 
-class FlightNormals(NamedTuple):
-  """One episode's standard normals of the sensors and actuators as flown (config sensing,
-  actuation); they do not act where those groups are off."""
-  sensor_episode: np.ndarray  # (sensing.N_EPISODE_NORMALS,): the gyro bias at reset
-  sensor_steps: np.ndarray  # (steps + 1, sensing.N_STEP_NORMALS): one row per observation
-  actuators: np.ndarray  # (actuation.N_EPISODE_NORMALS,): thrust errors and misalignments
-
-
-def flight_normals(rng, steps) -> FlightNormals:
-  """An episode's FlightNormals drawn from the generator rng."""
-  return FlightNormals(rng.standard_normal(sensing.N_EPISODE_NORMALS),
-                       rng.standard_normal((steps + 1, sensing.N_STEP_NORMALS)),
-                       rng.standard_normal(actuation.N_EPISODE_NORMALS))
-
-
-def zero_flight_normals(steps) -> FlightNormals:
-  """FlightNormals of zeros: the sensors' and actuators' deterministic parts alone
-  (quantization, latency, modulation, delay), no noise and no errors."""
-  return FlightNormals(np.zeros(sensing.N_EPISODE_NORMALS),
-                       np.zeros((steps + 1, sensing.N_STEP_NORMALS)),
-                       np.zeros(actuation.N_EPISODE_NORMALS))
-
-
 class Replayer:
-  """The scene in C MuJoCo (one MjModel and MjData) and the static data the loop reads."""
+  """The scene in C MuJoCo (one MjModel and MjData) and the statics the step reads
+  (task.Scene)."""
 
   def __init__(self, cfg):
     self.cfg = plain(cfg)
-    self.sensing = sensing.active(self.cfg)  # sensors as flown (sensing.py)
-    self.actuation = actuation.active(self.cfg)  # actuators as flown (actuation.py)
     self.model = model_lib.load_model(self.cfg)
     self.data = mujoco.MjData(self.model)
-    self.idx = model_lib.scene_index(self.model)
-    self.nominal_inertia = model_lib.nominal_target_inertia(self.model)
-    self.nominal_ipos = np.array(self.model.body_ipos[self.idx.target_body])
-    self.base_com = model_lib.base_com(self.model)
-    self.system_rate_map = system_rate_map(self.model)
-    self.policy_dt = self.cfg.timing.physics_dt * self.cfg.timing.substeps
+    self.scene = task.Scene.from_model(self.model, self.cfg)
+    self.idx = self.scene.idx
+    self.sensing = self.scene.sensing  # sensors as flown (sensing.py)
+    self.actuation = self.scene.actuation  # actuators as flown (actuation.py)
+    self.nominal_inertia = self.scene.nominal_inertia
+    self.nominal_ipos = self.scene.nominal_ipos
+    self.base_com = self.scene.base_com
+    self.system_rate_map = self.scene.system_rate_map
+    self.policy_dt = self.scene.policy_dt
 
   def draw(self, u, level=1.0):
     """initial.draw_target of 13 uniforms at a curriculum level."""
@@ -118,10 +94,8 @@ class Replayer:
                                 self.nominal_inertia, self.cfg)
 
   def kinematics(self, target_com):
-    """observe.read_kinematics of the current C MuJoCo state."""
-    d = self.data
-    return observe.read_kinematics(d.qpos, d.qvel, self.idx, self.base_com,
-                                   self.nominal_ipos + target_com)
+    """observe.Kinematics of the current C MuJoCo state."""
+    return task.kinematics(self.scene, self.data.qpos, self.data.qvel, target_com)
 
 
 # The model fields set_target writes.
@@ -154,21 +128,21 @@ def target_params(rp, draw):
       getattr(m, name)[:] = values
 
 
-def initial_data(m, d, idx, nominal_ipos, draw):
+def initial_data(m, d, scene, draw):
   """DetumbleEnv.initial_data in C data d: keyframe, target qvel from the draw, t = 0."""
+  idx = scene.idx
   mujoco.mj_resetDataKeyframe(m, d, idx.keyframe)
   d.qvel[:] = 0.0
   d.time = 0.0
-  quat = np.array(d.qpos[idx.target_qpos[3:7]])
-  d.qvel[idx.target_qvel] = free_joint_qvel(
-      np.asarray(draw.v0, np.float64), np.asarray(draw.w0, np.float64), quat,
-      nominal_ipos + np.asarray(draw.com, np.float64))
+  f64 = lambda x: np.asarray(x, np.float64)
+  d.qvel[idx.target_qvel] = task.target_qvel(scene, np.array(d.qpos), f64(draw.v0),
+                                             f64(draw.w0), f64(draw.com))
   mujoco.mj_forward(m, d)
 
 
 def initial_state(rp, draw):
   """initial_data in the replayer's own data."""
-  initial_data(rp.model, rp.data, rp.idx, rp.nominal_ipos, draw)
+  initial_data(rp.model, rp.data, rp.scene, draw)
 
 
 def momentum(m, d):
@@ -233,88 +207,36 @@ def _store_step(rec, k, action, ctrl, tau, work, terms, reward, n_col):
   rec["reward_terms"][k] = [terms[name] for name in rewards.TERMS]
 
 
-def first_observation(rp, kin, noise0, sensor_episode, sensor_step0):
-  """The reset's observation and the sensor state (None with Table I's exact sensors); the
-  arguments after kin are the reset's normals (FlightNormals' for the sensors)."""
-  cfg = rp.cfg
-  zeros = np.zeros(np.shape(noise0)[:-1] + (control.N_JOINTS + control.N_WRENCH,))
-  if not rp.sensing:
-    obs = observe.observation(kin, np.zeros_like(noise0), noise0, zeros, cfg)
-    return observe.sanitize(obs), None
-  meas, sensors = sensing.first_measurement(kin, sensor_episode, sensor_step0, noise0, cfg)
-  return observe.sanitize(observe.measured_observation(meas, zeros, cfg)), sensors
-
-
-def next_observation(rp, kin, base_twist, sensors, noise_k, step_normals, a):
-  """The observation after a policy step and the new sensor state: DetumbleEnv.step's."""
-  cfg = rp.cfg
-  if sensors is None:
-    return observe.sanitize(observe.observation(kin, base_twist, noise_k, a, cfg)), None
-  meas, sensors = sensing.measure(kin, sensors, step_normals, noise_k, cfg)
-  return observe.sanitize(observe.measured_observation(meas, a, cfg)), sensors
-
-
-def first_actuators(rp, actuator_normals):
-  """(the episode's actuation.ActuatorDraw, its empty delay line) from its FlightNormals'
-  actuator normals, or None with the continuous, exact, immediate wrench."""
-  if not rp.actuation:
-    return None
-  lead = np.shape(actuator_normals)[:-1]  # () for one episode, (B,) for a block
-  delay = np.zeros(lead + (rp.cfg.actuation.wrench_delay_steps, control.N_WRENCH))
-  return actuation.actuator_draw(actuator_normals, rp.cfg), delay
-
-
-def controls(rp, q, action, unit_wrench, actuators):
-  """(ctrl, new unit wrench, the unit wrench acting over the step, new actuator state):
-  DetumbleEnv.step's controls."""
-  if actuators is None:
-    ctrl, unit_wrench = control.actuator_controls(q, action, unit_wrench, rp.cfg)
-    return ctrl, unit_wrench, unit_wrench, None
-  draw, delay = actuators
-  ctrl, unit_wrench, applied, delay = control.flight_actuator_controls(
-      q, action, unit_wrench, delay, draw, rp.cfg)
-  return ctrl, unit_wrench, applied, (draw, delay)
-
-
 def _loop(rp, draw, policy, noise, flight, steps, rec):
-  """The policy steps of DetumbleEnv.step; returns the number done."""
-  cfg, m, d, idx = rp.cfg, rp.model, rp.data, rp.idx
+  """The policy steps of DetumbleEnv.step (task.actuate, the substeps, task.settle); returns
+  the number done."""
+  cfg, m, d, idx, scene = rp.cfg, rp.model, rp.data, rp.idx, rp.scene
   com = np.asarray(draw.com, np.float64)
   dt, n_sub = cfg.timing.physics_dt, cfg.timing.substeps
   arm_qpos, arm_qvel, servo = (_index(i) for i in (idx.arm_qpos, idx.arm_qvel, idx.servo_actuators))
   warnings = [d.warning[w] for w in BAD_STATE_WARNINGS]  # live views of the counters
   kin = rp.kinematics(com)
-  prev_action = np.zeros(control.N_JOINTS + control.N_WRENCH)
-  unit_wrench = np.zeros(control.N_WRENCH)
-  base_twist = np.concatenate([kin.v_base, kin.w_base])
-  obs, sensors = first_observation(rp, kin, noise[0], flight.sensor_episode,
-                                   flight.sensor_steps[0])
-  actuators = first_actuators(rp, flight.actuators)
+  obs, carry = task.begin(scene, kin, task.step_normals(noise, flight, 0),
+                          task.episode_normals(flight), cfg)
   _store_state(rec, 0, d, kin, obs)
   for k in range(steps):
     action = np.asarray(policy(obs), np.float64)
-    ctrl, unit_wrench, applied, actuators = controls(rp, d.qpos[arm_qpos], action, unit_wrench,
-                                                     actuators)
+    ctrl, applied, carry = task.actuate(scene, d.qpos[arm_qpos], action, carry, cfg)
     d.ctrl[:] = ctrl
     work = _substeps(m, d, n_sub, arm_qvel, servo, dt)
     sim_bad = _bad_state(warnings)
     kin = rp.kinematics(com)
-    a = np.clip(action, -1.0, 1.0)
     n_col = model_lib.colliding_pairs_cpu(m, d)
     tau = np.array(d.actuator_force[servo])
-    terms = rewards.reward_terms(kin, tau, action, prev_action, applied, n_col, cfg.reward,
-                                 rp.system_rate_map)
-    bad = sim_bad or bool(observe.implausible(d.qpos, d.qvel, kin, idx, cfg.termination))
-    obs, sensors = next_observation(rp, kin, base_twist, sensors, noise[k + 1],
-                                    flight.sensor_steps[k + 1], a)
-    reward = 0.0 if bad else float(rewards.total_reward(terms))
-    _store_step(rec, k, action, ctrl, tau, work, terms, reward, n_col)
+    out = task.settle(scene, kin, tau, n_col, d.qpos, d.qvel, action, applied, carry,
+                      task.step_normals(noise, flight, k + 1), cfg, sim_bad)
+    obs, carry, bad = out.obs, out.carry, bool(out.bad)
+    _store_step(rec, k, action, ctrl, tau, work, out.terms, float(out.reward), n_col)
     if not sim_bad:
       _store_state(rec, k + 1, d, kin, obs)
     if bad:
       rec["unstable"][k] = True
       return k + 1
-    prev_action, base_twist = action, np.concatenate([kin.v_base, kin.w_base])
   return steps
 
 

@@ -16,7 +16,7 @@ N_ENVS = 8  # the batch test_baseline steps too: one compile of vmap(step) serve
 def draw(env, v0, w0):
   """The nominal target moving with v0, w0 (world, at its CoM)."""
   return initial.nominal_draw(jp.asarray(v0, jp.float32), jp.asarray(w0, jp.float32),
-                              env._nominal_inertia, env.config)  # pylint: disable=protected-access
+                              env.scene.nominal_inertia, env.config)
 
 
 def start(env, v0, w0, key=0, com=(0.0, 0.0, 0.0)):
@@ -67,7 +67,7 @@ def test_reset_is_pure_and_keyed(env):
 
 def test_initial_state_matches_draw(env):
   s = start(env, [0.01, -0.005, 0.002], [0.05, 0.0, -0.03])
-  kin = env._kinematics(s.pipeline_state, s.info["target_com"])  # pylint: disable=protected-access
+  kin = env.kinematics(s.pipeline_state, s.info["target_com"])
   np.testing.assert_allclose(kin.v_deb, [0.01, -0.005, 0.002], atol=1e-7)
   np.testing.assert_allclose(kin.w_deb, [0.05, 0.0, -0.03], atol=1e-7)
   np.testing.assert_allclose(kin.v_base, 0.0, atol=1e-9)

@@ -239,35 +239,12 @@ def flight_env():
 
 
 # --- the env ------------------------------------------------------------------------------
-def test_defaults_leave_the_env_unchanged(env, step):
-  """Default config: the state holds Table I's info only, and each step's observation and
-  reward are today's functions (observe.observation, rewards.reward_terms) of its state,
-  with the target noise keyed as before."""
-  # pylint: disable=protected-access
-  cfg = env.config
-  assert not env._sensing and not env._actuation
-  rate_map = jp.asarray(env._system_rate_map, jp.float32)
-  state = env.reset(jax.random.PRNGKey(5))
+def test_defaults_keep_table_i_state(env):
+  """Default config: no sensor or actuator state is carried (the step's outputs themselves are
+  pinned by tests/test_step_fixture.py)."""
+  assert not env.scene.sensing and not env.scene.actuation
+  state = jax.jit(env.reset)(jax.random.PRNGKey(0))
   assert set(state.info) == TABLE_I_INFO
-  rng = np.random.default_rng(3)
-  for _ in range(3):
-    action = jp.asarray(rng.uniform(-1.2, 1.2, 20), jp.float32)
-    prev = state
-    state = step(prev, action)
-    assert set(state.info) == TABLE_I_INFO
-    kin = env._kinematics(state.pipeline_state, state.info["target_com"])
-    _, k_noise = jax.random.split(prev.info["rng"])
-    obs = observe.observation(kin, prev.info["base_twist"], jax.random.normal(k_noise, (6,)),
-                              jp.clip(action, -1.0, 1.0), cfg)
-    np.testing.assert_allclose(state.obs, obs, rtol=1e-5, atol=1e-6)
-    _, unit_wrench = control.actuator_controls(prev.pipeline_state.qpos[env.index.arm_qpos],
-                                               action, prev.info["unit_wrench"], cfg)
-    np.testing.assert_array_equal(state.info["unit_wrench"], unit_wrench)
-    terms = rewards.reward_terms(
-        kin, state.pipeline_state.actuator_force[env.index.servo_actuators], action,
-        prev.info["prev_action"], unit_wrench, env.count_collisions(state.pipeline_state),
-        cfg.reward, rate_map)
-    assert float(state.reward) == pytest.approx(float(rewards.total_reward(terms)), rel=1e-5)
 
 
 def test_flight_env_runs_finite(flight_env):
@@ -285,7 +262,7 @@ def test_flight_env_runs_finite(flight_env):
     assert jax.tree.structure(state) == structure
     assert np.all(np.isfinite(state.obs)) and np.isfinite(float(state.reward))
     assert float(state.done) == 0.0
-  kin = env._kinematics(state.pipeline_state, state.info["target_com"])  # pylint: disable=W0212
+  kin = env.kinematics(state.pipeline_state, state.info["target_com"])
   obs = observe.decode_rates(np.asarray(state.obs, np.float64), cfg)
   rt = np.asarray(kin.rot_base).T
   gyro_error = obs[9:12] - rt @ np.asarray(kin.w_base)
@@ -335,31 +312,27 @@ ENCODED = slice(18, 46)  # the observation's joint angles (rad) and rates (rad/s
 
 def flight_rollout(flight_env, draw, actions, key=7):
   """MJX states, observations and rewards of an open-loop episode, and the normals its keys
-  drew (DetumbleEnv.reset_from_draw's and step's splits): (arrays, noise, FlightNormals)."""
-  from detumble_jax import initial, replay  # pylint: disable=import-outside-toplevel
-  _, reset, step = flight_env
+  drew (env.reset_normals and env.step_normals): (arrays, noise, FlightNormals)."""
+  from detumble_jax import initial, task  # pylint: disable=import-outside-toplevel
+  env, reset, step = flight_env
   rng, k_noise = jax.random.split(jax.random.PRNGKey(key))
-  _, k_episode, k_step, k_actuators = jax.random.split(rng, 4)
-  noise, step_normals = [jax.random.normal(k_noise, (6,))], [
-      jax.random.normal(k_step, (sensing.N_STEP_NORMALS,))]
   state = reset(rng, initial.TargetDraw(*(jp.asarray(x, jp.float32) for x in draw)),
                 jp.int32(0), jp.float32(1.0), k_noise)
+  _, first, episode = env_lib.reset_normals(rng, k_noise, env.scene)
+  normals = [first]
   out = {"qpos": [state.pipeline_state.qpos], "qvel": [state.pipeline_state.qvel],
          "obs": [state.obs], "reward": []}
   for a in actions:
-    _, k_noise, k_sensor = jax.random.split(state.info["rng"], 3)
-    noise.append(jax.random.normal(k_noise, (6,)))
-    step_normals.append(jax.random.normal(k_sensor, (sensing.N_STEP_NORMALS,)))
+    normals.append(env_lib.step_normals(state.info["rng"], env.scene)[1])
     state = step(state, jp.asarray(a, jp.float32))
     for k in ("qpos", "qvel"):
       out[k].append(getattr(state.pipeline_state, k))
     out["obs"].append(state.obs)
     out["reward"].append(state.reward)
   f64 = lambda v: np.asarray(jp.stack(v) if isinstance(v, list) else v, np.float64)
-  normals = replay.FlightNormals(
-      f64(jax.random.normal(k_episode, (sensing.N_EPISODE_NORMALS,))), f64(step_normals),
-      f64(jax.random.normal(k_actuators, (actuation.N_EPISODE_NORMALS,))))
-  return {k: f64(v) for k, v in out.items()}, f64(noise), normals
+  flight = task.FlightNormals(f64(episode.sensors), f64([n.sensors for n in normals]),
+                              f64(episode.actuators))
+  return {k: f64(v) for k, v in out.items()}, f64([n.target for n in normals]), flight
 
 
 def test_cpu_replayer_matches_the_flight_env(flight_env):

@@ -49,7 +49,7 @@ from detumble_jax import actuation, control, model as model_lib, sensing
 from detumble_jax.arrays import matvec, transpose, xp_of
 from detumble_jax.momentum import (base_frame_inertia, base_frame_momentum_map, combined_com,
                                    keyframe_data, skew)
-from detumble_jax.observe import decode_rates
+from detumble_jax.observe import OBS_SIZE, decode_rates
 
 # --- default gains (how they were chosen: docs/experiments.md, "Baseline gains") ---------
 K_LINEAR = 2.0  # 1/s, linear-momentum decay rate: f = -K_LINEAR * P
@@ -94,6 +94,12 @@ def baseline_params(cfg, mj_model, **gains) -> BaselineParams:
       inertia_c=base_frame_inertia(mj_model, d, idx),
       f_max=float(cfg.platform.f_max), tau_max=float(cfg.platform.tau_max),
       dq_max=float(cfg.action.dq_max), **gains)
+
+
+def decoded_frame(obs, cfg):
+  """The observation's current frame (its first 66 floats: the policy may see more,
+  task.observation_size) with the rates decoded to SI units."""
+  return decode_rates(obs[..., :OBS_SIZE], cfg)
 
 
 def saturate(x, limit):
@@ -165,7 +171,7 @@ def make_baseline(cfg, mj_model, **gains):
   p = baseline_params(cfg, mj_model, **gains)
 
   def act(obs):
-    return baseline_action(decode_rates(np.asarray(obs, np.float64), cfg), p)
+    return baseline_action(decoded_frame(np.asarray(obs, np.float64), cfg), p)
   act.batched = True
   return act
 
@@ -174,7 +180,7 @@ def make_baseline_jax(cfg, mj_model, **gains):
   """A jit-able (and vmap-able) jax obs (66,) -> action (20,) function for the MJX env:
   the law on the observation as it comes (make_flight_baseline_jax adds the filter)."""
   p = as_jax(baseline_params(cfg, mj_model, **gains))
-  return lambda obs: baseline_action(decode_rates(obs, cfg), p)
+  return lambda obs: baseline_action(decoded_frame(obs, cfg), p)
 
 
 # --- sensors and actuators as flown: a Kalman filter of the system's momentum ---------------
@@ -408,7 +414,7 @@ class FlightBaseline:
 
   def step(self, obs, state: FilterState):
     """(action (..., 20), next FilterState) from encoded observations (..., 66)."""
-    obs = decode_rates(np.asarray(obs, np.float64), self.cfg)
+    obs = decoded_frame(np.asarray(obs, np.float64), self.cfg)
     return flight_baseline_step(obs, state, self.params, self.filter, self.cfg)
 
   def reset(self):
@@ -427,7 +433,7 @@ def make_flight_baseline_jax(cfg, mj_model, **gains):
   p = as_jax(params)
   fp = FilterParams(*(jp_f32(v) for v in filter_params(cfg, params)))
   init = lambda: filter_init(fp, cfg)
-  step = lambda obs, state: flight_baseline_step(decode_rates(obs, cfg), state, p, fp, cfg)
+  step = lambda obs, state: flight_baseline_step(decoded_frame(obs, cfg), state, p, fp, cfg)
   return init, step
 
 

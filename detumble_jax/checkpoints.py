@@ -46,12 +46,14 @@ def tree_to_params(tree):
   # (the evaluator's path) needs neither
   from brax.training import types  # pylint: disable=import-outside-toplevel
   from brax.training.acme import running_statistics  # pylint: disable=import-outside-toplevel
+  import jax  # pylint: disable=import-outside-toplevel
   import jax.numpy as jp  # pylint: disable=import-outside-toplevel
   n = tree["normalizer"]
   count = types.UInt64(hi=jp.asarray(n["count_hi"], jp.uint32), lo=jp.asarray(n["count_lo"], jp.uint32))
   norm = running_statistics.RunningStatisticsState(
-      mean=jp.asarray(n["mean"]), std=jp.asarray(n["std"]),
-      count=count, summed_variance=jp.asarray(n["summed_variance"]),
+      # a dict of arrays with a privileged critic (one statistic per observation entry)
+      mean=jax.tree.map(jp.asarray, n["mean"]), std=jax.tree.map(jp.asarray, n["std"]),
+      count=count, summed_variance=jax.tree.map(jp.asarray, n["summed_variance"]),
       std_eps=NORMALIZER_STD_EPS)
   return norm, tree["policy"], tree["value"]
 

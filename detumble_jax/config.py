@@ -22,6 +22,7 @@ PAPER_REWARD_WEIGHTS = dict(
 )
 
 RATE_ENCODINGS = ("asinh", "linear")
+MAX_HISTORY = 50  # frames of observation history (1 s at 50 Hz)
 # Along replayed episodes at most 3 capsule-box pairs had overlapping bounding spheres (the
 # only pairs that can touch); with the target pushed into the base, 6. k = 8 keeps every
 # pair that can touch in both (metric broadphase_overflow counts any it would drop) and runs
@@ -144,6 +145,9 @@ def default_config() -> config_dict.ConfigDict:
       # >= 0 pins the level; < 0 follows the schedule. The default, 1, is the full
       # distribution (an imported env, evaluation); training experiments set -1.
       fixed_level=1.0,
+      # the sensors' noise (every normal of sensing.py and the target estimate's) times the
+      # episode's curriculum level: quiet sensors while the targets are slow
+      sensor_noise=False,
   ))
 
   c.noise = config_dict.ConfigDict(dict(
@@ -166,6 +170,13 @@ def default_config() -> config_dict.ConfigDict:
       # one H100 run with it on did not lower the residual w_deb (docs/experiments.md).
       encode_qdot=False,
       qdot_scale=1e-4,  # rad/s
+      # What a flight controller has beyond one measurement (task.py, docs/modelling.md
+      # "Memory, an estimator, a privileged critic"); the defaults are Table I's 66 floats.
+      history=1,  # frames: the last k observations, newest first (1: the current one)
+      estimator=False,  # + the momentum filter's estimate and 1-sigma (baseline.py's filter)
+      # the value network also sees the exact state: the observation is a dict, "state"
+      # (the policy's, what the sensors give) and "privileged_state" (the critic's)
+      privileged_critic=False,
   ))
 
   c.reward = config_dict.ConfigDict(dict(
@@ -329,6 +340,7 @@ def validate(c: config_dict.ConfigDict) -> None:
       ("observation.a_scale", c.observation.a_scale > 0),
       ("observation.alpha_scale", c.observation.alpha_scale > 0),
       ("observation.qdot_scale", c.observation.qdot_scale > 0),
+      ("observation.history", 1 <= c.observation.history <= MAX_HISTORY),
       ("sensing.gyro_arw", c.sensing.gyro_arw >= 0),
       ("sensing.gyro_bias_sigma", c.sensing.gyro_bias_sigma >= 0),
       ("sensing.gyro_bias_tau", c.sensing.gyro_bias_tau > 0),

@@ -129,8 +129,13 @@ class DetumbleEnv(Env):
 
   # --- Brax Env interface -------------------------------------------------------------
   @property
-  def observation_size(self) -> int:
-    return observe.OBS_SIZE
+  def observation_size(self):
+    """The policy's observation size (task.observation_size); with a privileged critic, the
+    shapes of the observation dict's entries."""
+    if not self._scene.critic:
+      return task.observation_size(self._cfg)
+    return {task.POLICY_KEY: (task.observation_size(self._cfg),),
+            task.CRITIC_KEY: (task.critic_size(self._cfg),)}
 
   @property
   def action_size(self) -> int:
@@ -186,7 +191,8 @@ class DetumbleEnv(Env):
     data = self.initial_data(draw)
     kin = task.kinematics(scene, data.qpos, data.qvel, draw.com)
     rng, normals, episode = reset_normals(rng, k_noise, scene)
-    obs, carry = task.begin(scene, kin, normals, episode, self._cfg)
+    noise_scale = jp.asarray(level, jp.float32) if scene.noise_curriculum else None
+    obs, carry = task.begin(scene, kin, normals, episode, self._cfg, noise_scale)
     info = {
         "rng": rng,
         "progress": jp.asarray(progress, jp.int32),
@@ -196,6 +202,8 @@ class DetumbleEnv(Env):
         "target_inertia": jp.asarray(draw.inertia, jp.float32),
         "target_com": jp.asarray(draw.com, jp.float32),
     }
+    if scene.critic:  # no step before: no twist, no action
+      obs = self._with_critic(obs, kin, jp.zeros(6), jp.zeros(task.ACTION_SIZE), carry, info)
     metrics = {k: jp.zeros(()) for k in METRIC_KEYS}
     metrics["curriculum_level"] = jp.asarray(level, jp.float32)
     return State(data, obs, jp.zeros(()), jp.zeros(()), metrics, info)
@@ -215,14 +223,25 @@ class DetumbleEnv(Env):
     rng, normals = step_normals(info["rng"], scene)
     out = task.settle(scene, kin, data.actuator_force[scene.idx.servo_actuators], n_collisions,
                       data.qpos, data.qvel, action, applied, carry, normals, cfg)
+    obs = out.obs
+    if scene.critic:
+      obs = self._with_critic(obs, kin, carry.base_twist, jp.clip(action, -1.0, 1.0),
+                              out.carry, info)
     t = info["t"] + 1
     progress = info["progress"] + 1
     info = {**info, "rng": rng, "progress": progress, "t": t, **task.carry_fields(out.carry)}
     # merged, so keys a wrapper added at reset (Brax's eval 'reward') keep the structure
     metrics = {**state.metrics,
                **self._metrics(out.terms, kin, n_collisions, out.bad, t, progress, data)}
-    return state.replace(pipeline_state=data, obs=out.obs, reward=out.reward,
+    return state.replace(pipeline_state=data, obs=obs, reward=out.reward,
                          done=out.bad.astype(jp.float32), metrics=metrics, info=info)
+
+  def _with_critic(self, obs, kin, prev_base_twist, a, carry, info) -> dict:
+    """The observation dict of an asymmetric actor-critic: the policy's and the critic's."""
+    target = (info["target_mass"], info["target_inertia"], info["target_com"])
+    critic = task.critic_observation(self._scene, obs, kin, prev_base_twist, a, carry, target,
+                                     self._cfg)
+    return {task.POLICY_KEY: obs, task.CRITIC_KEY: critic}
 
   # --- physics helpers ----------------------------------------------------------------
   def initial_data(self, draw: initial.TargetDraw) -> mjx.Data:

@@ -288,10 +288,10 @@ class Shared:
 
 
 # --- records ------------------------------------------------------------------------------
-def block_records(n, steps, nq, nv, keep):
+def block_records(n, steps, nq, nv, keep, obs_size):
   """NaN-filled records of n episodes (replay.records with an episode axis): those in keep,
   and unstable."""
-  one = replay.records(steps, nq, nv)
+  one = replay.records(steps, nq, nv, obs_size)
   return {k: np.repeat(v[None], n, axis=0) for k, v in one.items()
           if keep is EVERYTHING or k in keep or k == "unstable"}
 
@@ -510,7 +510,7 @@ class _BlockRun:
       flight = rows.stack([task.zero_flight_normals(steps)] * n)
     rp, phys = engine.rp, engine.physics
     self.rp, self.phys, self.draws, self.steps = rp, phys, draws, steps
-    self.rec = block_records(n, steps, rp.model.nq, rp.model.nv, keep)
+    self.rec = block_records(n, steps, rp.model.nq, rp.model.nv, keep, rp.obs_size)
     com = self.stacked("com")  # the draws' CoM offsets (m, target frame)
     # lanes depend on n and the groups only: a row's float32 policy output depends on its batch
     per_group = max(1, LANES // len(makers))

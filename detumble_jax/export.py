@@ -31,7 +31,7 @@ import sys
 
 import numpy as np
 
-from detumble_jax import control, observe, rundir
+from detumble_jax import control, observe, rundir, task
 from detumble_jax import policy as policy_lib
 
 EXIT_BAD_INPUT = 2
@@ -163,6 +163,11 @@ def _nodes(helper, mlp):
   return nodes
 
 
+def input_size(mlp) -> int:
+  """The observation size an MlpPolicy takes (its first layer's input)."""
+  return int(mlp.layers[0][0].shape[0])
+
+
 def onnx_model(mlp, sidecar):
   """The ONNX ModelProto of an MlpPolicy; the sidecar's JSON rides along as metadata."""
   onnx = _need("onnx")
@@ -171,7 +176,7 @@ def onnx_model(mlp, sidecar):
   nodes = _nodes(helper, mlp)
   graph = helper.make_graph(
       nodes, "detumble_policy",
-      [helper.make_tensor_value_info(INPUT, f32, ["batch", observe.OBS_SIZE])],
+      [helper.make_tensor_value_info(INPUT, f32, ["batch", input_size(mlp)])],
       [helper.make_tensor_value_info(OUTPUT, f32, ["batch", policy_lib.ACTION_SIZE])],
       initializer=_constants(numpy_helper, mlp, nodes))
   model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", ONNX_OPSET)],
@@ -262,8 +267,14 @@ def observation_doc(cfg):
   linear = cfg.observation.rate_encoding == "linear"
   scales = np.asarray(observe.rate_scales(cfg, np), np.float64)
   encoded = np.zeros(observe.OBS_SIZE, bool) if linear else np.asarray(observe.rate_mask(cfg, np))
+  o = cfg.observation
   return {
-      "size": observe.OBS_SIZE, "dtype": "float32",
+      "size": task.observation_size(cfg), "dtype": "float32",
+      "layout": (f"{o.history} frame(s) of {observe.OBS_SIZE} floats, the current one first "
+                 "and then the earlier ones, newest first (at reset, copies of the first)"
+                 + ("; then 12 floats of the momentum filter (task.estimate_entries: "
+                    "(v_c, w_c) = (P / M, I_c^-1 L_c) and their 1-sigma, base frame, encoded "
+                    "as the rates)" if o.estimator else "")),
       "entries": _entries(OBSERVATION, scales, encoded),
       "joint_order": list(model_lib.ARM_JOINTS),
       "base_frame": "the base body's frame (freejoint base_free): world vectors v are given as "
@@ -322,14 +333,14 @@ def _git_commit():
 def sidecar(mlp, cfg, checkpoint, fmt, file_name):
   """FILE.json's content: what the file computes, its inputs and outputs, and its source."""
   policy_dt = cfg.timing.physics_dt * cfg.timing.substeps
-  sizes = [observe.OBS_SIZE] + [int(k.shape[1]) for k, _ in mlp.layers]
+  sizes = [input_size(mlp)] + [int(k.shape[1]) for k, _ in mlp.layers]
   return {
       "format": fmt, "file": file_name,
       "policy": {
           "distribution": mlp.distribution, "activation": mlp.activation, "layer_sizes": sizes,
           "formula": ("x = (obs - mean) / std; logits = MLP(x), activation after every layer "
                       f"but the last; {output_mapping(mlp.distribution)}"),
-          "input": {"name": INPUT, "shape": ["batch", observe.OBS_SIZE], "dtype": "float32"},
+          "input": {"name": INPUT, "shape": ["batch", input_size(mlp)], "dtype": "float32"},
           "output": {"name": OUTPUT, "shape": ["batch", policy_lib.ACTION_SIZE],
                      "dtype": "float32"},
           "rate_hz": 1.0 / policy_dt,

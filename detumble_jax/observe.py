@@ -52,8 +52,9 @@ def read_kinematics(qpos, qvel, idx, base_com, target_com):
                     qvel[..., idx.arm_qvel], rot_base)
 
 
-def observation(kin: Kinematics, prev_base_twist, noise_unit, prev_action, cfg):
-  """The 66-float observation; prev_base_twist is (v_b, w_b) world at the last step."""
+def raw_observation(kin: Kinematics, prev_base_twist, noise_unit, prev_action, cfg):
+  """The 66-float observation in SI units (before encode_rates); prev_base_twist is (v_b,
+  w_b) world at the last step."""
   xp = xp_of(kin.v_base, prev_base_twist, noise_unit, prev_action)
   rt = transpose(kin.rot_base)  # world -> base frame
   policy_dt = cfg.timing.physics_dt * cfg.timing.substeps
@@ -61,21 +62,29 @@ def observation(kin: Kinematics, prev_base_twist, noise_unit, prev_action, cfg):
   accel = (twist - prev_base_twist) / policy_dt
   sigma = xp.asarray([cfg.noise.v_deb] * 3 + [cfg.noise.w_deb] * 3)
   noisy = xp.concatenate([kin.v_deb, kin.w_deb], axis=-1) + sigma * noise_unit
-  raw = xp.concatenate([
+  return xp.concatenate([
       matvec(rt, noisy[..., 0:3]), matvec(rt, noisy[..., 3:6]),
       matvec(rt, kin.v_base), matvec(rt, kin.w_base),
       matvec(rt, accel[..., 0:3]), matvec(rt, accel[..., 3:6]),
       kin.q, kin.qdot, prev_action,
   ], axis=-1)
-  return encode_rates(raw, cfg)
+
+
+def observation(kin: Kinematics, prev_base_twist, noise_unit, prev_action, cfg):
+  """The 66-float observation (raw_observation, encoded)."""
+  return encode_rates(raw_observation(kin, prev_base_twist, noise_unit, prev_action, cfg), cfg)
+
+
+def raw_measured_observation(meas, prev_action):
+  """The 66-float observation in SI units from a sensing.Measurement (base frame)."""
+  xp = xp_of(meas.twist, prev_action)
+  return xp.concatenate([meas.target, meas.twist, meas.accel, meas.q, meas.qdot, prev_action],
+                        axis=-1)
 
 
 def measured_observation(meas, prev_action, cfg):
-  """The 66-float observation from a sensing.Measurement (base frame, SI units)."""
-  xp = xp_of(meas.twist, prev_action)
-  raw = xp.concatenate([meas.target, meas.twist, meas.accel, meas.q, meas.qdot, prev_action],
-                       axis=-1)
-  return encode_rates(raw, cfg)
+  """The 66-float observation from a sensing.Measurement (base frame, SI units), encoded."""
+  return encode_rates(raw_measured_observation(meas, prev_action), cfg)
 
 
 def rate_scales(cfg, xp):

@@ -14,11 +14,9 @@ mean itself, which the env clips to [-1, 1] as it clips a sample.
 
 import numpy as np
 
-from detumble_jax import config as config_lib
-from detumble_jax.control import N_JOINTS, N_WRENCH
-from detumble_jax.observe import OBS_SIZE
+from detumble_jax import config as config_lib, task
 
-ACTION_SIZE = N_JOINTS + N_WRENCH
+ACTION_SIZE = task.ACTION_SIZE
 KINDS = ("ppo", "baseline", "zero")
 DISTRIBUTIONS = ("tanh_normal", "normal")  # Brax's distribution_type values
 
@@ -99,7 +97,7 @@ def prime_blas():
 
 class MlpPolicy:
   """A deterministic Brax PPO policy held as float32 NumPy arrays (picklable); maps one
-  observation (66,) or a block of them (B, 66)."""
+  observation (n,) or a block of them (B, n), n its config's task.observation_size."""
 
   def __init__(self, layers, mean, std, activation, step=None, distribution="tanh_normal"):
     if activation not in ACTIVATIONS:
@@ -156,10 +154,10 @@ def _dense_layers(policy_tree, hidden, distribution):
   return named + [(head, params.get(head))], ACTION_SIZE, f"hidden_{n}" in trunk
 
 
-def _layers(policy_tree, hidden, distribution="tanh_normal"):
+def _layers(policy_tree, hidden, distribution="tanh_normal", obs_size=task.FRAME_SIZE):
   """[(kernel, bias)] of the policy's layers, checked against the config's layer sizes."""
   named, out_size, extra = _dense_layers(policy_tree, hidden, distribution)
-  sizes = [OBS_SIZE] + list(hidden) + [out_size]
+  sizes = [obs_size] + list(hidden) + [out_size]
   layers = []
   for i, (name, layer) in enumerate(named):
     if not isinstance(layer, dict) or "kernel" not in layer or "bias" not in layer:
@@ -181,17 +179,29 @@ def from_tree(tree, cfg, step=None):
   if distribution not in DISTRIBUTIONS:
     raise PolicyError(f"network.distribution {distribution!r} has no NumPy policy; "
                       f"known: {', '.join(DISTRIBUTIONS)}")
-  layers = _layers(tree.get("policy"), _setting(cfg, "network.policy_hidden"), distribution)
+  obs_size = task.observation_size(_setting(cfg, "env"))
+  layers = _layers(tree.get("policy"), _setting(cfg, "network.policy_hidden"), distribution,
+                   obs_size)
   if _setting(cfg, "ppo.normalize_observations"):
     norm = tree.get("normalizer") or {}
     if "mean" not in norm or "std" not in norm:
       raise PolicyError("checkpoint has no observation normaliser mean/std")
-    mean, std = np.asarray(norm["mean"]), np.asarray(norm["std"])
-    if mean.shape != (OBS_SIZE,) or std.shape != (OBS_SIZE,):
-      raise PolicyError(f"normaliser has shape {mean.shape}, expected ({OBS_SIZE},)")
+    mean, std = (policy_entry(norm[k]) for k in ("mean", "std"))
+    if mean.shape != (obs_size,) or std.shape != (obs_size,):
+      raise PolicyError(f"normaliser has shape {mean.shape}, expected ({obs_size},)")
   else:
-    mean, std = np.zeros(OBS_SIZE), np.ones(OBS_SIZE)
+    mean, std = np.zeros(obs_size), np.ones(obs_size)
   return MlpPolicy(layers, mean, std, _setting(cfg, "network.activation"), step, distribution)
+
+
+def policy_entry(stat):
+  """The policy's part of a normaliser statistic: the observation's own, or with a
+  privileged critic (a dict of observations) its task.POLICY_KEY entry."""
+  if isinstance(stat, dict):
+    if task.POLICY_KEY not in stat:
+      raise PolicyError(f"normaliser has no {task.POLICY_KEY!r} entry: {sorted(stat)}")
+    stat = stat[task.POLICY_KEY]
+  return np.asarray(stat)
 
 
 def _baseline(cfg, mj_model):

@@ -74,7 +74,8 @@ class Replayer:
     self.cfg = plain(cfg)
     self.model = model_lib.load_model(self.cfg)
     self.data = mujoco.MjData(self.model)
-    self.scene = task.Scene.from_model(self.model, self.cfg)
+    self.scene = task.Scene.from_model(self.model, self.cfg, critic=False)  # the policy alone
+    self.obs_size = task.observation_size(self.cfg)
     self.idx = self.scene.idx
     self.sensing = self.scene.sensing  # sensors as flown (sensing.py)
     self.actuation = self.scene.actuation  # actuators as flown (actuation.py)
@@ -176,13 +177,13 @@ def _substeps(m, d, n, arm_qvel, servo, dt):
   return float(work) * dt
 
 
-def records(steps, nq, nv):
-  """NaN-filled arrays of one episode."""
+def records(steps, nq, nv, obs_size=observe.OBS_SIZE):
+  """NaN-filled arrays of one episode (obs_size: the policy's, task.observation_size)."""
   nan = lambda *shape: np.full(shape, np.nan)
   rec = {k: nan(steps + 1, 3) for k in ("v_deb", "w_deb", "v_base", "w_base")}
   rec.update(qpos=nan(steps + 1, nq), qvel=nan(steps + 1, nv),
              joint_velocity=nan(steps + 1, control.N_JOINTS),
-             obs=nan(steps + 1, observe.OBS_SIZE),
+             obs=nan(steps + 1, obs_size),
              action=nan(steps, control.N_JOINTS + control.N_WRENCH),
              wrench=nan(steps, control.N_WRENCH), joint_torque=nan(steps, control.N_JOINTS),
              arm_work=nan(steps), reward=nan(steps), collisions=nan(steps),
@@ -263,7 +264,7 @@ def run_episode(rp, draw, policy, noise, steps=None, flight=None):
   if is_stateful(policy):  # a fresh episode
     policy.reset()
   m, d = rp.model, rp.data
-  rec = records(steps, m.nq, m.nv)
+  rec = records(steps, m.nq, m.nv, rp.obs_size)
   with quiet_warnings(), target_params(rp, draw):
     initial_state(rp, draw)
     p0, l0 = momentum(m, d)

@@ -23,7 +23,7 @@ import pathlib
 import sys
 import time
 
-from detumble_jax import logging_tb, policy
+from detumble_jax import logging_tb, policy, task
 
 EXIT_BAD_INPUT = 2
 METRICS_FILE = "metrics.jsonl"
@@ -94,8 +94,9 @@ def enable_compile_cache() -> str:
   return path
 
 
-def network_factory(net):
-  """The paper's policy and value MLPs for Brax PPO."""
+def network_factory(net, privileged_critic=False):
+  """The paper's policy and value MLPs for Brax PPO; with a privileged critic the value MLP
+  reads the observation dict's critic entry (task.CRITIC_KEY), the policy its own."""
   import jax  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
   from detumble_jax import compat  # pylint: disable=import-outside-toplevel
@@ -108,7 +109,9 @@ def network_factory(net):
         activation=getattr(jax.nn, net.activation),
         distribution_type=net.distribution,
         # 'normal': a state-independent std held as its log (positive at any step size)
-        noise_std_type="log", init_noise_std=net.init_noise_std)
+        noise_std_type="log", init_noise_std=net.init_noise_std,
+        policy_obs_key=task.POLICY_KEY,
+        value_obs_key=task.CRITIC_KEY if privileged_critic else task.POLICY_KEY)
     head = policy.output_layer(net.distribution, len(net.policy_hidden))
     scale = net.policy_head_init_scale  # read now: net is a mutable ConfigDict
     init = lambda key: compat.strongly_typed(
@@ -135,7 +138,9 @@ def ppo_train_args(cfg) -> dict:
   ppo = {k: v for k, v in cfg.ppo.items() if k not in ("num_timesteps", "num_evals")}
   ppo["normalize_observations_std_eps"] = checkpoints.NORMALIZER_STD_EPS
   return dict(environment=DetumbleEnv(cfg.env), episode_length=cfg.env.timing.episode_steps,
-              wrap_env_fn=wrap_for_training, network_factory=network_factory(cfg.network), **ppo)
+              wrap_env_fn=wrap_for_training,
+              network_factory=network_factory(cfg.network, cfg.env.observation.privileged_critic),
+              **ppo)
 
 
 def schedule(cfg, done_steps: int):
@@ -594,8 +599,11 @@ def network_shapes(cfg) -> dict:
   """param_shapes of the policy and value parameters that cfg.network gives (no arrays made)."""
   import jax  # pylint: disable=import-outside-toplevel
   from brax.training.acme import running_statistics  # pylint: disable=import-outside-toplevel
-  from detumble_jax.observe import OBS_SIZE  # pylint: disable=import-outside-toplevel
-  nets = network_factory(cfg.network)(OBS_SIZE, policy.ACTION_SIZE,
+  privileged = cfg.env.observation.privileged_critic
+  obs_size = task.observation_size(cfg.env)
+  if privileged:
+    obs_size = {task.POLICY_KEY: (obs_size,), task.CRITIC_KEY: (task.critic_size(cfg.env),)}
+  nets = network_factory(cfg.network, privileged)(obs_size, policy.ACTION_SIZE,
                                       preprocess_observations_fn=running_statistics.normalize)
   key = jax.random.PRNGKey(0)
   return param_shapes({"policy": jax.eval_shape(nets.policy_network.init, key),

@@ -4,10 +4,31 @@ Each config holds `name`, `env` (detumble_jax.config.default_config() with chang
 `network`, `ppo` (brax ppo.train's arguments) and `run` (checkpointing and logging).
 """
 
-from experiments import flight, paper, paper_rsl, signal, smoke
+import functools
+
+from experiments import flight, flight_critic, flight_estimator, flight_full, flight_history
+from experiments import fast, paper, paper_rsl, signal, smoke
+
+# the flight variants (docs/experiments.md, "A policy that flies"); each has a `_smoke`
+# version, its env and step with smoke's sizes, that trains end to end on a CPU
+FLIGHT_VARIANTS = {
+    "flight": flight.config,
+    "flight_history": flight_history.config,
+    "flight_critic": flight_critic.config,
+    "flight_estimator": flight_estimator.config,
+    "flight_full": flight_full.config,
+}
+
+
+def _smoke_of(name):
+  """The smoke version of experiment `name` (smoke.shrunk)."""
+  return smoke.shrunk(FLIGHT_VARIANTS[name](), f"{name}_smoke")
+
 
 REGISTRY = {
-    "flight": flight.config,
+    **FLIGHT_VARIANTS,
+    **{f"{n}_smoke": functools.partial(_smoke_of, n) for n in FLIGHT_VARIANTS},
+    "fast": fast.config,
     "paper": paper.config,
     "paper_rsl": paper_rsl.config,
     "signal": signal.config,

@@ -7,8 +7,13 @@ from experiments import paper
 
 def config() -> config_dict.ConfigDict:
   """The paper experiment shrunk until it runs in seconds."""
-  c = paper.config()
-  c.name = "smoke"
+  return shrunk(paper.config(), "smoke")
+
+
+def shrunk(c: config_dict.ConfigDict, name: str) -> config_dict.ConfigDict:
+  """An experiment's config (changed in place) with smoke's sizes: the same env and step,
+  tiny networks, batches and episodes."""
+  c.name = name
   c.env.timing.episode_steps = 20
   c.network.policy_hidden = (32, 32)
   c.network.value_hidden = (32, 32)

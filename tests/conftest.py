@@ -194,6 +194,35 @@ def signal_training(signal_chain) -> list:
   return signal_chain.wait("signal_training")
 
 
+FLIGHT_SMOKE = "flight_full_smoke"  # every input of the flight variants, smoke's sizes
+
+
+@pytest.fixture(scope="session", autouse=True)
+def flight_smoke_chain(request, tmp_path_factory):
+  """`--exp flight_full_smoke` training (history, the filter's estimate, the privileged
+  critic, the noise curriculum), started with the session when a selected test needs it."""
+  if not selected(request, "flight_smoke_run"):
+    yield None
+    return
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+
+  def flight_smoke_run(jobs):
+    run = jobs.root / SMOKE_RUN
+    python_module(jobs, "flight_smoke", ["detumble_jax.train", "--exp", FLIGHT_SMOKE, "--out",
+                                         str(run), "--quiet"], env)
+    return run
+
+  jobs = Jobs(tmp_path_factory.mktemp("flight_smoke"), {"flight_smoke_run": flight_smoke_run})
+  yield jobs
+  jobs.kill()
+
+
+@pytest.fixture(scope="session")
+def flight_smoke_run(flight_smoke_chain) -> pathlib.Path:
+  """The flight_full_smoke run directory."""
+  return flight_smoke_chain.wait("flight_smoke_run")
+
+
 SMOKE_RUN, KL_PROBE_JSON = "run", "kl.json"  # the smoke chain's outputs, in its root
 KL_PROBE_VARIANTS = ("2:1e-6", "2:1e-2")  # minibatches:learning rate, a slow and a fast one
 

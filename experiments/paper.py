@@ -74,7 +74,7 @@ def config() -> config_dict.ConfigDict:
       # Isaac Lab scales each step's reward by the policy dt (0.02 s).
       reward_scaling=0.02,
       # Brax's count, the start included: 10 eval points (checkpoint + evaluation), one per
-      # tenth of the run; none at step 0 (train.Recorder evaluates after each interval)
+      # tenth of the run; none at step 0 (runlog.Recorder evaluates after each interval)
       num_evals=11,
       num_eval_envs=256,
       deterministic_eval=True,

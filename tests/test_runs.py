@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from experiments import registry
-from detumble_jax import checkpoints, eval as eval_lib, experiment, metrics, policy, rundir, train
+from detumble_jax import checkpoints, eval as eval_lib, experiment, metrics, policy, rundir, runlog, train
 
 
 # --- helpers -------------------------------------------------------------------------------
@@ -217,20 +217,20 @@ GOOD = {"eval/episode_unstable": 0.0, **{f"eval/episode_final/{k}": metrics.PAPE
     {"eval/episode_unstable": None},
 ])
 def test_unstable_or_non_finite_evaluation_scores_as_failure(change):
-  assert train.evaluation_score(GOOD) == pytest.approx(1.0)
+  assert runlog.evaluation_score(GOOD) == pytest.approx(1.0)
   bad = {**GOOD, **change}
   bad = {k: v for k, v in bad.items() if v is not None}
-  assert train.evaluation_score(bad) == float("inf")
+  assert runlog.evaluation_score(bad) == float("inf")
   # even with every residual at zero, as the env reports an unstable episode's
   zero = {**bad, **{f"eval/episode_final/{k}": 0.0 for k in metrics.RESIDUALS}}
   if "eval/episode_unstable" in change:
-    assert train.evaluation_score(zero) == float("inf")
+    assert runlog.evaluation_score(zero) == float("inf")
 
 
 def _recorder(tmp_path):
   cfg = registry.load("smoke")
   train.schedule(cfg, 0)
-  return train.Recorder(cfg, tmp_path, 0, True, None)
+  return runlog.Recorder(cfg, tmp_path, 0, True, None)
 
 
 def _params(smoke_run):
@@ -262,7 +262,7 @@ def test_non_finite_parameters_are_not_saved(smoke_run, tmp_path):
   pol = jax.tree.map(lambda x: x * np.nan, pol)
   recorder = _recorder(tmp_path)
   try:
-    with pytest.raises(train.TrainingError, match="not finite.*no checkpoint was saved"):
+    with pytest.raises(runlog.TrainingError, match="not finite.*no checkpoint was saved"):
       recorder.save(64, None, (norm, pol, value))
   finally:
     recorder.close()
@@ -364,8 +364,8 @@ def test_metrics_rows_stay_unique_per_source_and_step(tmp_path):
           for n in (64, 128, 192) for s in ("train", "eval")]
   (tmp_path / "metrics.jsonl").write_text(
       "".join(json.dumps(r) + "\n" for r in made + made[:1]) + '{"source": "ev')  # torn line
-  assert train.trim_metrics(tmp_path, 128) == 3
-  assert [train.row_key(r) for r in rows(tmp_path)] == [
+  assert runlog.trim_metrics(tmp_path, 128) == 3
+  assert [runlog.row_key(r) for r in rows(tmp_path)] == [
       ("train", 64), ("eval", 64), ("train", 128), ("eval", 128)]
   recorder = _recorder(tmp_path)
   try:
@@ -375,7 +375,7 @@ def test_metrics_rows_stay_unique_per_source_and_step(tmp_path):
     recorder.progress(64, {"episode/sum_reward": 2.0})
   finally:
     recorder.close()
-  keys = [train.row_key(r) for r in rows(tmp_path)]
+  keys = [runlog.row_key(r) for r in rows(tmp_path)]
   assert keys[-1] == ("train", 192) and len(keys) == len(set(keys)) == 5
 
 

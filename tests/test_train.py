@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from experiments import registry
-from detumble_jax import checkpoints, config as config_lib, experiment, metrics, policy, train
+from detumble_jax import checkpoints, config as config_lib, experiment, metrics, policy, runlog, train
 
 
 def rows(run_dir):
@@ -53,7 +53,7 @@ def test_brax_training_episode_log_becomes_train_rows(tmp_path):
   from detumble_jax.env import METRIC_KEYS  # pylint: disable=import-outside-toplevel
   cfg = registry.load("smoke")
   train.schedule(cfg, 0)
-  recorder = train.Recorder(cfg, tmp_path, 0, True, None)
+  recorder = runlog.Recorder(cfg, tmp_path, 0, True, None)
   log = logger.EpisodeMetricsLogger(steps_between_logging=1, progress_fn=recorder.progress)
   n = 4  # finished episodes, with the keys of Brax's EpisodeWrapper and of the env
   episode = {k: np.arange(n, dtype=np.float32) for k in ("sum_reward", "length", *METRIC_KEYS)}
@@ -73,7 +73,7 @@ def test_best_checkpoint_is_the_best_evaluated_one(smoke_run):
   step, _, meta = checkpoints.latest(smoke_run / checkpoints.BEST_DIR)
   assert step == best_step and meta["paper_ratio"] == pytest.approx(scored[best_step])
   assert checkpoints.latest_meta(smoke_run / checkpoints.BEST_DIR) == meta
-  assert train.best_score(smoke_run) == pytest.approx(scored[best_step])
+  assert runlog.best_score(smoke_run) == pytest.approx(scored[best_step])
   assert checkpoints.read_config(smoke_run / checkpoints.BEST_DIR) == checkpoints.read_config(smoke_run)
 
 

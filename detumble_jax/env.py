@@ -69,8 +69,11 @@ def warp_collision_counter(pair_table: np.ndarray, npair: int):
 class DetumbleEnv(Env):
   """Dual-arm servicer holding a tumbling target; the policy drives the system to rest."""
 
-  def __init__(self, config=None):
+  def __init__(self, config=None, schedule: initial.Schedule = initial.Schedule()):
+    """config: the env config (default_config() when None); schedule: the curriculum's run
+    state (initial.schedule of the training budget; unused at a fixed level)."""
     self._cfg = frozen(config)
+    self._schedule = initial.Schedule(*schedule)
     self._mj_model = model_lib.load_model(self._cfg)
     self._idx = model_lib.scene_index(self._mj_model)
     self._impl = backend.resolve(self._cfg.solver.impl)
@@ -128,6 +131,11 @@ class DetumbleEnv(Env):
     return self._cfg
 
   @property
+  def schedule(self) -> initial.Schedule:
+    """The curriculum's run state that reset and the level metric read."""
+    return self._schedule
+
+  @property
   def mj_model(self) -> mujoco.MjModel:
     return self._mj_model
 
@@ -147,13 +155,13 @@ class DetumbleEnv(Env):
 
   def reset(self, rng: jax.Array) -> State:
     """A fresh episode at the curriculum level of the run's start."""
-    start = jp.asarray(self._cfg.curriculum.start_steps_per_env, jp.int32)
+    start = jp.asarray(self._schedule.start_steps_per_env, jp.int32)
     return self.reset_with_progress(rng, start)
 
   def reset_with_progress(self, rng: jax.Array, progress: jax.Array) -> State:
     """A fresh episode at the curriculum level of `progress` policy steps into the run."""
     rng, k_draw, k_noise = jax.random.split(rng, 3)
-    level = initial.curriculum_level(progress, self._cfg)
+    level = initial.curriculum_level(progress, self._cfg, self._schedule)
     u = jax.random.uniform(k_draw, (initial.N_UNIFORMS,))
     draw = initial.draw_target(u, level, self._nominal_inertia, self._cfg)
     return self.reset_from_draw(rng, draw, progress, level, k_noise)
@@ -315,6 +323,6 @@ class DetumbleEnv(Env):
     metrics["collisions"] = n_collisions
     metrics["broadphase_overflow"] = self.broadphase_overflow(data)
     metrics["unstable"] = bad.astype(jp.float32)
-    metrics["curriculum_level"] = jp.asarray(initial.curriculum_level(progress, self._cfg),
-                                             jp.float32)
+    metrics["curriculum_level"] = jp.asarray(
+        initial.curriculum_level(progress, self._cfg, self._schedule), jp.float32)
     return metrics

@@ -16,13 +16,26 @@ class TargetDraw(NamedTuple):
   com: object  # m, CoM in the target frame (nominal is the origin)
 
 
-def curriculum_level(progress_steps, cfg):
+class Schedule(NamedTuple):
+  """The curriculum's run state: set by the training budget and the resume point, not by
+  the config (which holds the curriculum's shape: end_fraction, fixed_level)."""
+  total_steps_per_env: int = 1  # policy steps each env takes in the whole run
+  start_steps_per_env: int = 0  # policy steps each env had taken when this training started
+
+
+def schedule(num_timesteps: int, num_envs: int, done_steps: int = 0) -> Schedule:
+  """The Schedule of a run of num_timesteps env steps over num_envs envs, of which
+  done_steps were done before this training (a resume's checkpoint)."""
+  return Schedule(max(1, num_timesteps // num_envs), done_steps // num_envs)
+
+
+def curriculum_level(progress_steps, cfg, run: Schedule = Schedule()):
   """Level in [0, 1]: linear in this env's policy steps until end_fraction of the run."""
   c = cfg.curriculum
   if c.fixed_level >= 0:
     return c.fixed_level + 0.0 * progress_steps
   xp = xp_of(progress_steps)
-  ramp = c.end_fraction * c.total_steps_per_env
+  ramp = c.end_fraction * run.total_steps_per_env
   return xp.clip(progress_steps / ramp, 0.0, 1.0)
 
 

@@ -25,7 +25,9 @@ class TrainingError(ValueError):
 def level_at(cfg, env_steps: int) -> float:
   """Training curriculum level after env_steps environment steps of the run."""
   from detumble_jax import initial  # pylint: disable=import-outside-toplevel
-  return float(initial.curriculum_level(env_steps / cfg.ppo.num_envs, cfg.env))
+  p = cfg.ppo
+  return float(initial.curriculum_level(env_steps / p.num_envs, cfg.env,
+                                        initial.schedule(p.num_timesteps, p.num_envs)))
 
 
 class Recorder:

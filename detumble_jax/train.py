@@ -120,14 +120,17 @@ def scale_layer(params, path, scale):
   return jax.tree_util.tree_map_with_path(lambda keys, x: x * scale if under(keys) else x, params)
 
 
-def ppo_train_args(cfg) -> dict:
-  """ppo.train's env, wrapper, networks and ppo values; callers add the budget and evals."""
+def ppo_train_args(cfg, done_before: int = 0) -> dict:
+  """ppo.train's env, wrapper, networks and ppo values for a training that starts at env
+  step done_before of the run (the curriculum's start); callers add the budget and evals."""
   from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
   from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
-  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints, initial  # pylint: disable=import-outside-toplevel
   ppo = {k: v for k, v in cfg.ppo.items() if k not in ("num_timesteps", "num_evals")}
   ppo["normalize_observations_std_eps"] = checkpoints.NORMALIZER_STD_EPS
-  return dict(environment=DetumbleEnv(cfg.env), episode_length=cfg.env.timing.episode_steps,
+  env = DetumbleEnv(cfg.env, initial.schedule(cfg.ppo.num_timesteps, cfg.ppo.num_envs,
+                                              done_before))
+  return dict(environment=env, episode_length=cfg.env.timing.episode_steps,
               wrap_env_fn=wrap_for_training, network_factory=network_factory(cfg.network), **ppo)
 
 
@@ -180,7 +183,7 @@ def follow() -> None:
   plan = distributed.receive_plan()
   cfg = experiment.from_dict(json.loads(plan.config))
   train_with_brax(cfg, None, plan.done_before, plan.remaining, plan.restore, True,
-                  ppo_train_args(cfg), None)
+                  ppo_train_args(cfg, plan.done_before), None)
 
 
 def configure(cfg, args) -> None:
@@ -235,7 +238,7 @@ def prepared(cfg, done_before: int):
   schedule(cfg, 0)
   saved = experiment.to_json(cfg)
   schedule(cfg, done_before)
-  return saved, ppo_train_args(cfg), DetumbleEnv(eval_env_config(cfg))
+  return saved, ppo_train_args(cfg, done_before), DetumbleEnv(eval_env_config(cfg))
 
 
 def write_configs(run_dir, saved: str) -> None:

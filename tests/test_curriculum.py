@@ -8,18 +8,25 @@ import pytest
 from detumble_jax import DetumbleEnv, default_config, initial, wrap_for_training
 
 
-def schedule_config(total_steps_per_env):
+def schedule_config():
   c = default_config()
   c.curriculum.fixed_level = -1.0
-  c.curriculum.total_steps_per_env = total_steps_per_env
   return c
 
 
 @pytest.mark.parametrize("fraction, level", [(0.0, 0.0), (0.35, 0.5), (0.70, 1.0), (1.0, 1.0)])
 def test_level_at_fractions_of_training(fraction, level):
-  cfg = schedule_config(1000)
-  assert float(initial.curriculum_level(fraction * 1000, cfg)) == pytest.approx(level)
-  assert float(initial.curriculum_level(jp.asarray(fraction * 1000), cfg)) == pytest.approx(level)
+  cfg, run = schedule_config(), initial.Schedule(total_steps_per_env=1000)
+  assert float(initial.curriculum_level(fraction * 1000, cfg, run)) == pytest.approx(level)
+  assert float(initial.curriculum_level(jp.asarray(fraction * 1000), cfg, run)) == pytest.approx(level)
+
+
+def test_schedule_of_a_run_and_of_a_resume():
+  """16 envs over 1600 env steps: 100 policy steps each; a resume at 400 env steps starts each
+  env 25 steps in. A budget under one step per env still ramps over one step."""
+  assert initial.schedule(1600, 16) == initial.Schedule(100, 0)
+  assert initial.schedule(1600, 16, done_steps=400) == initial.Schedule(100, 25)
+  assert initial.schedule(8, 16) == initial.Schedule(1, 0)
 
 
 def test_fixed_level_overrides_schedule():
@@ -44,7 +51,7 @@ EPISODE, N_ENVS = 3, 4
 @pytest.fixture(scope="module")
 def auto_reset():
   """The env and its jitted training wrapper: episodes of 3 steps in 4 slots."""
-  env = DetumbleEnv(schedule_config(total_steps_per_env=20))
+  env = DetumbleEnv(schedule_config(), initial.Schedule(total_steps_per_env=20))
   wrapped = wrap_for_training(env, episode_length=EPISODE)
   state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), N_ENVS))
   return env, state, jax.jit(wrapped.step)

@@ -138,9 +138,9 @@ def default_config() -> config_dict.ConfigDict:
   ))
 
   c.curriculum = config_dict.ConfigDict(dict(
-      end_fraction=0.7,  # level reaches 1 at 70% of training
-      total_steps_per_env=1,  # policy steps each env takes in the whole run (set by train)
-      start_steps_per_env=0,  # progress already made (set by train on resume)
+      # level reaches 1 at 70% of training (of initial.Schedule, the run state that the
+      # training budget sets)
+      end_fraction=0.7,
       # >= 0 pins the level; < 0 follows the schedule. The default, 1, is the full
       # distribution (an imported env, evaluation); training experiments set -1.
       fixed_level=1.0,
@@ -318,8 +318,6 @@ def validate(c: config_dict.ConfigDict) -> None:
       ("initial.inertia_scale", 0.0 <= c.initial.inertia_scale < 1.0),
       ("initial.com_offset", c.initial.com_offset >= 0),
       ("curriculum.end_fraction", 0.0 < c.curriculum.end_fraction <= 1.0),
-      ("curriculum.total_steps_per_env", c.curriculum.total_steps_per_env >= 1),
-      ("curriculum.start_steps_per_env", c.curriculum.start_steps_per_env >= 0),
       ("curriculum.fixed_level", c.curriculum.fixed_level <= 1.0),
       ("noise.v_deb", c.noise.v_deb >= 0),
       ("noise.w_deb", c.noise.w_deb >= 0),

@@ -52,7 +52,7 @@ class Settings(NamedTuple):
 
 class Plan(NamedTuple):
   """What process 0 trains, as every process must: the same config, steps and parameters."""
-  config: str  # experiment.to_json of the training config (curriculum fields scheduled)
+  config: str  # experiment.to_json of the training config
   done_before: int  # env steps of the checkpoint resumed from (0 for a new run)
   remaining: int  # env steps to train
   restore: Optional[dict]  # the checkpoint's params tree (checkpoints.params_to_tree), or None

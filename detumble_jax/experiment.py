@@ -4,6 +4,7 @@ The configs themselves are built by the registry in the top-level `experiments` 
 """
 
 import ast
+import copy
 import json
 
 from ml_collections import config_dict
@@ -186,6 +187,11 @@ LEGACY_VALUES = {
 }
 
 
+# Env keys of configs saved before they left the config, dropped on reading: the
+# curriculum's run state, now initial.Schedule (the training budget and resume point set it).
+RETIRED_VALUES = ("curriculum.total_steps_per_env", "curriculum.start_steps_per_env")
+
+
 # Network keys added later, with the values that the runs saved before them used.
 LEGACY_NETWORK = {"distribution": "tanh_normal", "init_noise_std": 0.5,
                   "policy_head_init_scale": 1.0}
@@ -198,6 +204,7 @@ def from_dict(d: dict) -> config_dict.ConfigDict:
   wrongly typed value; validate() checks the values themselves.
   """
   check_structure(d)
+  d = {**d, "env": _without(d["env"], RETIRED_VALUES)}
   check_kinds(d)
   cfg = config_dict.ConfigDict(_floats_as_floats(d))
   for key, old in LEGACY_NETWORK.items():
@@ -221,6 +228,20 @@ def _floats_as_floats(d: dict) -> dict:
     section, _, key = dotted.partition(".")
     if kind.startswith("float") and key and isinstance(out[section].get(key), int):
       out[section][key] = float(out[section][key])
+  return out
+
+
+def _without(saved: dict, dotted_keys) -> dict:
+  """A copy of a saved (JSON) dict without the dotted keys it holds."""
+  out = copy.deepcopy(saved)
+  for dotted in dotted_keys:
+    parent, _, leaf = dotted.rpartition(".")
+    try:
+      node = config_lib.lookup(out, parent) if parent else out
+    except KeyError:
+      continue
+    if isinstance(node, dict):
+      node.pop(leaf, None)
   return out
 
 

@@ -20,6 +20,7 @@ import math
 import os
 import pathlib
 import sys
+from typing import NamedTuple, Optional
 
 from detumble_jax import logging_tb, policy, runlog
 from detumble_jax.runlog import TrainingError
@@ -134,22 +135,15 @@ def ppo_train_args(cfg, done_before: int = 0) -> dict:
               wrap_env_fn=wrap_for_training, network_factory=network_factory(cfg.network), **ppo)
 
 
-def schedule(cfg, done_steps: int):
-  """Sets the curriculum fields of the env config for a run that has done_steps already."""
-  p = cfg.ppo
-  cfg.env.curriculum.total_steps_per_env = max(1, p.num_timesteps // p.num_envs)
-  cfg.env.curriculum.start_steps_per_env = done_steps // p.num_envs
-
-
 def eval_env_config(cfg):
   """The evaluations' env config: the full distribution, the same at every resume point.
 
-  The curriculum's start would be a constant of the evaluator's program (via reset's
-  progress), so a resumed run would miss the compile cache and compile it again.
+  Its env takes no schedule: the curriculum's start would be a constant of the evaluator's
+  program (via reset's progress), so a resumed run would miss the compile cache and compile
+  it again.
   """
   c = cfg.env.copy_and_resolve_references()
   c.curriculum.fixed_level = 1.0
-  c.curriculum.start_steps_per_env = 0
   return c
 
 
@@ -182,8 +176,8 @@ def follow() -> None:
   from detumble_jax import distributed, experiment  # pylint: disable=import-outside-toplevel
   plan = distributed.receive_plan()
   cfg = experiment.from_dict(json.loads(plan.config))
-  train_with_brax(cfg, None, plan.done_before, plan.remaining, plan.restore, True,
-                  ppo_train_args(cfg, plan.done_before), None)
+  train_with_brax(Training(cfg, None, plan.done_before, plan.remaining, plan.restore,
+                           quiet=True))
 
 
 def configure(cfg, args) -> None:
@@ -235,10 +229,7 @@ def prepared(cfg, done_before: int):
   steps: the envs are built here, so that a scene error comes before anything is written."""
   from detumble_jax import experiment  # pylint: disable=import-outside-toplevel
   from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
-  schedule(cfg, 0)
-  saved = experiment.to_json(cfg)
-  schedule(cfg, done_before)
-  return saved, ppo_train_args(cfg, done_before), DetumbleEnv(eval_env_config(cfg))
+  return experiment.to_json(cfg), ppo_train_args(cfg, done_before), DetumbleEnv(eval_env_config(cfg))
 
 
 def write_configs(run_dir, saved: str) -> None:
@@ -274,8 +265,8 @@ def start(args) -> pathlib.Path:
         raise FileExistsError(f"directory {run_dir} is not empty (use --resume to continue it)")
       try:
         write_configs(run_dir, saved)
-        train_with_brax(cfg, run_dir, 0, cfg.ppo.num_timesteps, None, args.quiet,
-                        train_args, eval_env)
+        train_with_brax(Training(cfg, run_dir, 0, cfg.ppo.num_timesteps, quiet=args.quiet,
+                                 train_args=train_args, eval_env=eval_env))
       except BaseException:
         remove_if_no_checkpoint(run_dir)
         raise
@@ -407,13 +398,26 @@ def resume(args) -> pathlib.Path:
             f"{checkpoints.UNREADABLE_DIR}/; resuming from env step {step}", file=sys.stderr)
     write_configs(run_dir, saved)
     runlog.trim_metrics(run_dir, done_before)
-    train_with_brax(cfg, run_dir, done_before, remaining, tree, args.quiet, train_args,
-                    eval_env, wall_before if math.isfinite(wall_before) else 0.0)
+    train_with_brax(Training(cfg, run_dir, done_before, remaining, tree, args.quiet,
+                             train_args, eval_env,
+                             wall_before if math.isfinite(wall_before) else 0.0))
   return run_dir
 
 
-def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet, train_args, eval_env,
-                    wall_before=0.0):
+class Training(NamedTuple):
+  """One ppo.train of a run: what train_with_brax trains, from where, and where it records."""
+  cfg: object  # the checked experiment config (ConfigDict)
+  run_dir: Optional[pathlib.Path]  # None: a process after the first, which records nothing
+  done_before: int  # env steps of the run before this training (a resume's checkpoint)
+  remaining: int  # env steps to train
+  restore: Optional[dict] = None  # the checkpoint tree to continue from; None: a fresh start
+  quiet: bool = False  # no progress lines
+  train_args: Optional[dict] = None  # ppo_train_args(cfg, done_before), built if None
+  eval_env: object = None  # the evaluations' DetumbleEnv (eval_env_config); process 0's
+  wall_before: float = 0.0  # wall seconds of the run before it: wall_s counts on
+
+
+def train_with_brax(t: Training) -> None:
   """ppo.train on DetumbleEnv with the fresh-reset wrapper; writes the curve at the end.
 
   run_dir None: a process after the first, which records nothing. Process 0 first sends
@@ -423,22 +427,23 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet, train_
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
   from detumble_jax import checkpoints, compat, distributed, experiment  # pylint: disable=import-outside-toplevel
 
-  p = cfg.ppo
+  cfg, run_dir, p = t.cfg, t.run_dir, t.cfg.ppo
+  train_args = ppo_train_args(cfg, t.done_before) if t.train_args is None else t.train_args
   interval = p.num_timesteps / max(p.num_evals - 1, 1)
-  num_evals = max(2, math.ceil(remaining / interval) + 1)
+  num_evals = max(2, math.ceil(t.remaining / interval) + 1)
   if run_dir is None:
     recorder = runlog.NoRecorder()
   else:
-    recorder = runlog.Recorder(cfg, run_dir, done_before, quiet, eval_env, wall_before)
+    recorder = runlog.Recorder(cfg, run_dir, t.done_before, t.quiet, t.eval_env, t.wall_before)
   with compat.compile_once(), contextlib.closing(recorder):  # the training epoch compiles once
     if run_dir is not None:
-      distributed.send_plan(distributed.Plan(experiment.to_json(cfg), done_before, remaining,
-                                             restore))
-      if not quiet:
+      distributed.send_plan(distributed.Plan(experiment.to_json(cfg), t.done_before,
+                                             t.remaining, t.restore))
+      if not t.quiet:
         print(device_line(cfg), flush=True)
     ppo.train(
-        run_evals=False, num_timesteps=remaining, num_evals=num_evals,
-        restore_params=None if restore is None else checkpoints.tree_to_params(restore),
+        run_evals=False, num_timesteps=t.remaining, num_evals=num_evals,
+        restore_params=None if t.restore is None else checkpoints.tree_to_params(t.restore),
         progress_fn=recorder.progress, policy_params_fn=recorder.save,
         log_training_metrics=cfg.run.get("log_training_metrics", True),
         training_metrics_steps=int(interval), **train_args)

@@ -229,7 +229,6 @@ def test_unstable_or_non_finite_evaluation_scores_as_failure(change):
 
 def _recorder(tmp_path):
   cfg = registry.load("smoke")
-  train.schedule(cfg, 0)
   return runlog.Recorder(cfg, tmp_path, 0, True, None)
 
 

@@ -53,9 +53,8 @@ def test_a_damaged_event_file_is_an_error(tmp_path):
 
 def test_recorder_writes_event_files_and_names_tensorboard(tmp_path, capsys):
   from experiments import registry  # pylint: disable=import-outside-toplevel
-  from detumble_jax import runlog, train  # pylint: disable=import-outside-toplevel
+  from detumble_jax import runlog  # pylint: disable=import-outside-toplevel
   cfg = registry.load("smoke")
-  train.schedule(cfg, 0)
   recorder = runlog.Recorder(cfg, tmp_path, 0, False, None)
   assert f"tensorboard --logdir {tmp_path}" in capsys.readouterr().out
   recorder.progress(1_024, {"eval/episode_reward": 7.5, "training/sps": 100.0})

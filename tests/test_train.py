@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from experiments import registry
-from detumble_jax import checkpoints, config as config_lib, experiment, metrics, policy, runlog, train
+from detumble_jax import checkpoints, config as config_lib, experiment, initial, metrics, policy, runlog, train
 
 
 def rows(run_dir):
@@ -52,7 +52,6 @@ def test_brax_training_episode_log_becomes_train_rows(tmp_path):
   from brax.training import logger  # pylint: disable=import-outside-toplevel
   from detumble_jax.env import METRIC_KEYS  # pylint: disable=import-outside-toplevel
   cfg = registry.load("smoke")
-  train.schedule(cfg, 0)
   recorder = runlog.Recorder(cfg, tmp_path, 0, True, None)
   log = logger.EpisodeMetricsLogger(steps_between_logging=1, progress_fn=recorder.progress)
   n = 4  # finished episodes, with the keys of Brax's EpisodeWrapper and of the env
@@ -114,15 +113,19 @@ def test_resume_after_first_checkpoint_matches_straight_run(smoke_run, tmp_path)
   assert len(checkpoints.steps(killed / checkpoints.BEST_DIR)) == 1
 
 
-def test_evaluator_config_is_the_same_at_every_resume_point():
-  """So that a resumed run finds the evaluator's program in the compile cache."""
+def test_evaluator_env_is_the_same_at_every_resume_point():
+  """So that a resumed run finds the evaluator's program in the compile cache; the training
+  env's curriculum starts where the resume does, and the saved config holds no run state."""
   cfg = registry.load("smoke")
-  train.schedule(cfg, 0)
-  first = train.eval_env_config(cfg).to_dict()
-  train.schedule(cfg, cfg.ppo.num_timesteps // 2)
-  assert cfg.env.curriculum.start_steps_per_env > 0  # the training env's start moves
-  assert train.eval_env_config(cfg).to_dict() == first
-  assert first["curriculum"]["fixed_level"] == 1.0  # the full distribution
+  saved, fresh, eval_env = train.prepared(cfg, 0)
+  half = cfg.ppo.num_timesteps // 2
+  saved_half, resumed, eval_env_half = train.prepared(cfg, half)
+  assert saved_half == saved == experiment.to_json(registry.load("smoke"))
+  per_env = cfg.ppo.num_timesteps // cfg.ppo.num_envs
+  assert fresh["environment"].schedule == initial.Schedule(per_env, 0)
+  assert resumed["environment"].schedule == initial.Schedule(per_env, half // cfg.ppo.num_envs)
+  assert eval_env.config == eval_env_half.config and eval_env.schedule == eval_env_half.schedule
+  assert eval_env.config.curriculum.fixed_level == 1.0  # the full distribution
 
 
 def test_resume_of_a_finished_run_does_nothing(smoke_run, capsys):
@@ -194,6 +197,9 @@ def test_config_saved_before_a_key_existed_replays_as_it_ran():
   assert cfg.env.solver.iterations == saved["env"]["solver"]["iterations"]
   del saved["env"]["solver"]["max_geom_pairs"]
   assert experiment.from_dict(saved).env.solver.max_geom_pairs == -1  # every pair, as it ran
+  saved["env"]["curriculum"].update(total_steps_per_env=12000, start_steps_per_env=6000)
+  curriculum = experiment.from_dict(saved).env.curriculum  # the run state, once in the config
+  assert "total_steps_per_env" not in curriculum and "start_steps_per_env" not in curriculum
   paper = registry.load("paper")
   today = experiment.from_dict(json.loads(experiment.to_json(paper)))
   for dotted in experiment.LEGACY_VALUES:  # a config saved today replays with today's values

@@ -76,7 +76,6 @@ def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
     experiment.apply_override(cfg, o)
   per_iter = env_steps_per_training_step(p)
   p.num_timesteps = per_iter * iterations
-  train.schedule(cfg, 0)
   stamps = []
   t0 = time.time()
   with compat.compile_once():  # as train.train_with_brax runs it, training-episode logging included

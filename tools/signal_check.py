@@ -21,7 +21,6 @@ def trained_params(cfg) -> list:
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
   from detumble_jax import checkpoints, compat, experiment, train  # pylint: disable=import-outside-toplevel
   experiment.validate(cfg)
-  train.schedule(cfg, 0)
   trees = []
   keep = lambda step, _, params: trees.append((int(step), checkpoints.params_to_tree(params)))
   with compat.compile_once():

@@ -1,6 +1,25 @@
-"""Experiment configs: dotted --set overrides, validation, JSON round trip.
+"""Experiment configs: the network, PPO and run defaults, dotted --set overrides,
+validation, JSON round trip.
 
-The configs themselves are built by the registry in the top-level `experiments` package.
+A config holds `name`, `env` (config.default_config()), `network`, `ppo` and `run`
+(default_network(), default_ppo(), default_run()): their keys and kinds are the defaults'
+keys and kinds. The experiments themselves are built by the registry in `experiments`.
+
+The defaults are the paper's experiment (section III-A and the appendix) mapped onto Brax
+PPO. Isaac Lab's "2000 iterations" (rsl_rl): each iteration collects 24 steps from every
+env, then runs 5 epochs of 4 minibatches. In Brax's terms, with the paper's 4096 envs:
+  batch_size * num_minibatches = 1024 * 4 = 4096 unrolls = one 24-step unroll per env,
+  so one Brax training step = 4096 x 24 = 98,304 env steps = one rsl_rl iteration;
+  num_timesteps = 2000 x 98,304 = 196.6 M env steps; num_updates_per_batch = 5.
+What the defaults run (faster on one GPU, the same budget): 16384 envs, batch_size 1024 x 16
+  minibatches = one 24-step unroll per env per iteration = 393,216 env steps; 500
+  iterations = 196.6 M env steps, 5 epochs each: the paper's env steps, its 40,000
+  minibatch updates and its minibatch of 24,576 samples, in a quarter of the iterations.
+  The paper's own mapping: `--set ppo.num_envs=4096 --set ppo.batch_size=1024
+  --set ppo.num_minibatches=4`.
+Where the paper is silent: rsl_rl's adaptive-KL learning rate (1e-3 start, desired KL 0.01)
+and entropy cost 1e-3. The action distribution is rsl_rl's, the paper's ("normal": one
+learned std per action, 0.5 at init, the sample clipped by the env).
 """
 
 import ast
@@ -55,29 +74,90 @@ def apply_override(cfg: config_dict.ConfigDict, assignment: str) -> None:
     raise ConfigError(f"bad value for {key}: {text!r} (expected {type(old).__name__})") from e
 
 
-# The kinds (config.is_kind) of the values outside env, whose kinds are default_config()'s.
-# '?': may be None (Brax's default). A saved config may lack the OPTIONAL keys: the runs
-# saved before they existed ran with Brax's defaults.
-KINDS = {
-    "name": "str",
-    "network.policy_hidden": "ints", "network.value_hidden": "ints",
-    "network.activation": "str", "network.distribution": "str",
-    "network.init_noise_std": "float", "network.policy_head_init_scale": "float",
-    "ppo.num_timesteps": "int", "ppo.num_envs": "int", "ppo.unroll_length": "int",
-    "ppo.batch_size": "int", "ppo.num_minibatches": "int", "ppo.num_updates_per_batch": "int",
-    "ppo.action_repeat": "int", "ppo.learning_rate": "float",
-    "ppo.learning_rate_schedule": "str?", "ppo.desired_kl": "float",
-    "ppo.learning_rate_schedule_min_lr": "float", "ppo.learning_rate_schedule_max_lr": "float",
-    "ppo.entropy_cost": "float", "ppo.discounting": "float", "ppo.gae_lambda": "float",
-    "ppo.clipping_epsilon": "float", "ppo.max_grad_norm": "float?",
-    "ppo.normalize_observations": "bool", "ppo.reward_scaling": "float",
-    "ppo.num_evals": "int", "ppo.num_eval_envs": "int", "ppo.deterministic_eval": "bool",
-    "ppo.seed": "int",
-    "run.keep_checkpoints": "int", "run.log_training_metrics": "bool",
-}
-OPTIONAL = ("ppo.learning_rate_schedule_min_lr", "ppo.learning_rate_schedule_max_lr",
-            "run.log_training_metrics")
+# The paper's budget in Brax's batches (the module docstring): 500 iterations of one
+# 24-step unroll of 16384 envs, in 16 minibatches.
+NUM_ENVS = 16384
+UNROLL = 24
+MINIBATCHES = 16
+ITERATIONS = 500
+
+
+def default_network() -> config_dict.ConfigDict:
+  """The paper's policy and value MLPs (Brax's ppo_networks)."""
+  return config_dict.ConfigDict(dict(
+      policy_hidden=(256, 256, 256), value_hidden=(256, 256, 256), activation="tanh",
+      # Brax's action distribution (policy.DISTRIBUTIONS). "tanh_normal": tanh of a Gaussian
+      # whose std the MLP outputs (softplus + 0.001). "normal": rsl_rl's, the paper's: a
+      # Gaussian with one learned std per action, independent of the state, starting at
+      # init_noise_std; the env clips the sample to [-1, 1].
+      distribution="normal",
+      init_noise_std=0.5,  # "normal" only
+      # the policy's output layer at init, times this: 1 is Brax's lecun_uniform; small
+      # values start PPO at about the zero action (Andrychowicz et al. 2021 advise 0.01)
+      policy_head_init_scale=1.0))
+
+
+def default_ppo() -> config_dict.ConfigDict:
+  """The paper's PPO as brax ppo.train's arguments (the module docstring's mapping)."""
+  return config_dict.ConfigDict(dict(
+      num_timesteps=ITERATIONS * NUM_ENVS * UNROLL,
+      num_envs=NUM_ENVS,
+      unroll_length=UNROLL,
+      batch_size=NUM_ENVS // MINIBATCHES,
+      num_minibatches=MINIBATCHES,
+      num_updates_per_batch=5,
+      action_repeat=1,
+      learning_rate=1e-3,
+      learning_rate_schedule="ADAPTIVE_KL",
+      desired_kl=0.01,
+      # the adaptive rate's bounds (rsl_rl's and Brax's); it changes by 1.5x per minibatch
+      learning_rate_schedule_min_lr=1e-5,
+      learning_rate_schedule_max_lr=1e-2,
+      entropy_cost=1e-3,
+      discounting=0.99,
+      gae_lambda=0.95,
+      clipping_epsilon=0.2,
+      max_grad_norm=1.0,
+      normalize_observations=True,
+      # Isaac Lab scales each step's reward by the policy dt (0.02 s).
+      reward_scaling=0.02,
+      # Brax's count, the start included: 10 eval points (checkpoint + evaluation), one per
+      # tenth of the run; none at step 0 (runlog.Recorder evaluates after each interval)
+      num_evals=11,
+      num_eval_envs=256,
+      deterministic_eval=True,
+      seed=0,
+  ))
+
+
+def default_run() -> config_dict.ConfigDict:
+  """Checkpointing and logging of a run."""
+  # log_training_metrics: training-episode rows in metrics.jsonl. Off by default (Brax's
+  # default too): Brax hands every step's (unroll x envs) episode metrics to a host callback,
+  # 38 MB and (tools.bench, a 2-core CPU) 15 ms of host work per training step of
+  # 393,216 env steps, while the GPU waits. The evaluation rows carry every reward term and
+  # residual without it.
+  return config_dict.ConfigDict(dict(keep_checkpoints=3, log_training_metrics=False))
+
+
 SECTIONS = ("env", "network", "ppo", "run")
+DEFAULTS = {"network": default_network, "ppo": default_ppo, "run": default_run}
+# Values that may be None (Brax's default): kind '<kind>?'.
+NULLABLE = ("ppo.learning_rate_schedule", "ppo.max_grad_norm")
+
+
+def section_kinds() -> dict:
+  """{dotted key: kind} (config.is_kind) of the values outside env, from the defaults'
+  values; env's kinds are default_config()'s."""
+  kinds = {"name": "str"}
+  for section, default in DEFAULTS.items():
+    for key, value in config_lib.leaves(default()).items():
+      dotted = f"{section}.{key}"
+      kinds[dotted] = config_lib.kind_of(value) + ("?" if dotted in NULLABLE else "")
+  return kinds
+
+
+KINDS = section_kinds()
 # ppo.learning_rate_schedule's values, those of Brax's ppo optimizer.LRSchedule (a test checks
 # them): named here so that checking a config (the evaluator's first step) imports no Brax,
 # which takes ~5 s
@@ -109,7 +189,7 @@ def check_kinds(d: dict) -> None:
 def check_values(cfg: config_dict.ConfigDict) -> None:
   """ConfigError for a missing required key, a non-finite float or an unknown enum value."""
   values = config_lib.leaves(cfg)
-  missing = sorted(set(KINDS) - set(values) - set(OPTIONAL))
+  missing = sorted(set(KINDS) - set(values))
   if missing:
     raise ConfigError(f"the config has no {missing[0]}")
   bad = config_lib.non_finite(values)
@@ -165,9 +245,7 @@ def validate(cfg: config_dict.ConfigDict) -> None:
                       f"{net.policy_head_init_scale!r}")
   if not net.init_noise_std > 0:
     raise ConfigError(f"config value out of range: network.init_noise_std = {net.init_noise_std!r}")
-  # configs saved before these keys existed ran with Brax's defaults
-  lo = p.get("learning_rate_schedule_min_lr", 1e-5)
-  hi = p.get("learning_rate_schedule_max_lr", 1e-2)
+  lo, hi = p.learning_rate_schedule_min_lr, p.learning_rate_schedule_max_lr
   if not 0.0 < lo <= hi:
     raise ConfigError(f"config value out of range: ppo.learning_rate_schedule_min_lr = {lo!r}"
                       f" (must be positive and at most the max, {hi!r})")
@@ -192,9 +270,13 @@ LEGACY_VALUES = {
 RETIRED_VALUES = ("curriculum.total_steps_per_env", "curriculum.start_steps_per_env")
 
 
-# Network keys added later, with the values that the runs saved before them used.
-LEGACY_NETWORK = {"distribution": "tanh_normal", "init_noise_std": 0.5,
-                  "policy_head_init_scale": 1.0}
+# Keys outside env added later, with the values that the runs saved before them ran with
+# (Brax's defaults for the learning rate's bounds; training-episode rows were logged).
+LEGACY_SETTINGS = {"network.distribution": "tanh_normal", "network.init_noise_std": 0.5,
+                   "network.policy_head_init_scale": 1.0,
+                   "ppo.learning_rate_schedule_min_lr": 1e-5,
+                   "ppo.learning_rate_schedule_max_lr": 1e-2,
+                   "run.log_training_metrics": True}
 
 
 def from_dict(d: dict) -> config_dict.ConfigDict:
@@ -207,9 +289,10 @@ def from_dict(d: dict) -> config_dict.ConfigDict:
   d = {**d, "env": _without(d["env"], RETIRED_VALUES)}
   check_kinds(d)
   cfg = config_dict.ConfigDict(_floats_as_floats(d))
-  for key, old in LEGACY_NETWORK.items():
-    if key not in d["network"]:
-      cfg.network[key] = old
+  for dotted, old in LEGACY_SETTINGS.items():
+    section, key = dotted.split(".")
+    if key not in d[section]:
+      cfg[section][key] = old
   env = config_lib.default_config()
   for dotted, old in LEGACY_VALUES.items():
     if not _has(d["env"], dotted):

@@ -445,7 +445,7 @@ def train_with_brax(t: Training) -> None:
         run_evals=False, num_timesteps=t.remaining, num_evals=num_evals,
         restore_params=None if t.restore is None else checkpoints.tree_to_params(t.restore),
         progress_fn=recorder.progress, policy_params_fn=recorder.save,
-        log_training_metrics=cfg.run.get("log_training_metrics", True),
+        log_training_metrics=cfg.run.log_training_metrics,
         training_metrics_steps=int(interval), **train_args)
   if run_dir is None:
     return

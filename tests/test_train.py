@@ -206,6 +206,22 @@ def test_config_saved_before_a_key_existed_replays_as_it_ran():
     assert config_lib.lookup(today.env, dotted) == config_lib.lookup(paper.env, dotted)
 
 
+def test_settings_saved_before_a_key_existed_replay_as_they_ran():
+  """A saved network, PPO or run section without a key added later gets the value its run
+  had (experiment.LEGACY_SETTINGS), and a config of today keeps its own."""
+  saved = json.loads(experiment.to_json(registry.load("paper")))
+  for dotted in experiment.LEGACY_SETTINGS:
+    section, key = dotted.split(".")
+    del saved[section][key]
+  cfg = experiment.from_dict(saved)
+  experiment.validate(cfg)
+  for dotted, old in experiment.LEGACY_SETTINGS.items():
+    assert config_lib.lookup(cfg, dotted) == old, dotted
+  today = registry.load("paper")
+  again = experiment.from_dict(json.loads(experiment.to_json(today)))
+  assert experiment.to_json(again) == experiment.to_json(today)
+
+
 @pytest.mark.parametrize("name", registry.names())
 def test_every_experiment_loads_validates_and_round_trips(name):
   cfg = registry.load(name)

@@ -6,9 +6,10 @@ detumble_jax.replay, never the env) do not pay for importing JAX and MJX.
 
 import importlib
 
-from detumble_jax import _quiet
+from detumble_jax import _checkout, _quiet
 
 _quiet.install()
+_checkout.install()
 
 _EXPORTS = {"DetumbleEnv": "detumble_jax.env", "default_config": "detumble_jax.config",
             "wrap_for_training": "detumble_jax.wrappers", "load_policy": "detumble_jax.checkpoints"}

@@ -108,7 +108,7 @@ def parse_args(argv):
 # --- inputs -----------------------------------------------------------------------------
 def load_env_config(args):
   """(env config at level 1, checkpoint dir or None, where the config came from)."""
-  from experiments import registry  # pylint: disable=import-outside-toplevel
+  from detumble_jax.experiments import registry  # pylint: disable=import-outside-toplevel
   from detumble_jax import checkpoints, config as config_lib, experiment  # pylint: disable=import-outside-toplevel
   given = args.checkpoint is not None
   ckpt = pathlib.Path(args.checkpoint) if given else DEFAULT_CHECKPOINT

@@ -34,8 +34,8 @@ class SceneIndex:
 
 
 def scene_path(name: str) -> pathlib.Path:
-  """Absolute path of a scene file of the `scenes` package (installed as package data)."""
-  return pathlib.Path(str(importlib.resources.files("scenes") / name))
+  """Absolute path of a scene file of detumble_jax.scenes (scenes/, installed as package data)."""
+  return pathlib.Path(str(importlib.resources.files("detumble_jax.scenes") / name))
 
 
 def load_model(cfg) -> mujoco.MjModel:

@@ -246,7 +246,7 @@ def start(args) -> pathlib.Path:
   Should training fail before its first checkpoint, the directory is left as it was found
   (removed if this run created it): there is nothing to resume.
   """
-  from experiments import registry  # pylint: disable=import-outside-toplevel
+  from detumble_jax.experiments import registry  # pylint: disable=import-outside-toplevel
   from detumble_jax import experiment, rundir  # pylint: disable=import-outside-toplevel
   try:
     cfg = registry.load(args.exp)

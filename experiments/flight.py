@@ -15,7 +15,7 @@ presets; the navigation-grade one is an evaluation condition (detumble_jax/robus
 from ml_collections import config_dict
 
 from detumble_jax.config import with_flight_actuation, with_flight_sensing
-from experiments import paper
+from detumble_jax.experiments import paper
 
 
 def config() -> config_dict.ConfigDict:

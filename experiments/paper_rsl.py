@@ -10,7 +10,7 @@ why it was not shipped: docs/experiments.md (results/training/2026-12-15-rsl-k8)
 
 from ml_collections import config_dict
 
-from experiments import paper
+from detumble_jax.experiments import paper
 
 MINIBATCHES = 4
 ITERATIONS = 260

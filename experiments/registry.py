@@ -4,7 +4,7 @@ Each config holds `name`, `env` (detumble_jax.config.default_config() with chang
 `network`, `ppo` (brax ppo.train's arguments) and `run` (checkpointing and logging).
 """
 
-from experiments import flight, paper, paper_rsl, signal, smoke
+from detumble_jax.experiments import flight, paper, paper_rsl, signal, smoke
 
 REGISTRY = {
     "flight": flight.config,

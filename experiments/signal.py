@@ -19,7 +19,7 @@ Not a detumbling result: a check that the training loop learns from the reward.
 
 from ml_collections import config_dict
 
-from experiments import smoke
+from detumble_jax.experiments import smoke
 
 
 def config() -> config_dict.ConfigDict:

@@ -2,7 +2,7 @@
 
 from ml_collections import config_dict
 
-from experiments import paper
+from detumble_jax.experiments import paper
 
 
 def config() -> config_dict.ConfigDict:

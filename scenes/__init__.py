@@ -1,1 +1,2 @@
-"""The MuJoCo scenes, installed as package data (detumble_jax.model.scene_path)."""
+"""The MuJoCo scenes, imported as detumble_jax.scenes and installed as its package data
+(detumble_jax.model.scene_path)."""

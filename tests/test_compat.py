@@ -10,7 +10,7 @@ from jax import numpy as jp
 import numpy as np
 import pytest
 
-from experiments import registry
+from detumble_jax.experiments import registry
 from detumble_jax import compat, experiment, policy, train
 
 

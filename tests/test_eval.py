@@ -12,7 +12,7 @@ from jax import numpy as jp
 import numpy as np
 import pytest
 
-from experiments import registry
+from detumble_jax.experiments import registry
 from detumble_jax import checkpoints, eval as eval_lib, experiment, metrics, policy, replay
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

@@ -7,12 +7,16 @@ import sys
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("detumble_jax", "experiments", "tools")
+# top-level folders imported under another name (pyproject.toml's package-dir)
+IMPORTED_AS = {"experiments": "detumble_jax.experiments"}
+EXPERIMENTS = IMPORTED_AS["experiments"]
 # the command-line entry points: the only library modules that may import the experiments
 CLIS = ("detumble_jax.train", "detumble_jax.eval", "detumble_jax.robustness")
 
 
 def module_name(path: pathlib.Path) -> str:
   parts = path.relative_to(ROOT).with_suffix("").parts
+  parts = (*IMPORTED_AS.get(parts[0], parts[0]).split("."), *parts[1:])
   return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
@@ -62,13 +66,15 @@ def test_no_import_cycles():
 
 
 def test_the_library_imports_no_tool_and_experiments_only_from_clis():
-  for m, deps in graph().items():
-    if m.startswith("detumble_jax"):
+  g = graph()
+  assert f"{EXPERIMENTS}.registry" in g["detumble_jax.train"]  # the graph sees the renamed folder
+  for m, deps in g.items():
+    if m.startswith(EXPERIMENTS):
+      assert not any(d.startswith("tools") for d in deps), (m, deps)
+    elif m.startswith("detumble_jax"):
       assert not any(d.startswith("tools") for d in deps), (m, deps)
       if m not in CLIS:
-        assert not any(d.startswith("experiments") for d in deps), (m, deps)
-    if m.startswith("experiments"):
-      assert not any(d.startswith("tools") for d in deps), (m, deps)
+        assert not any(d.startswith(EXPERIMENTS) for d in deps), (m, deps)
 
 
 def test_importing_the_env_and_brax_prints_nothing():

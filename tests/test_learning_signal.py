@@ -8,7 +8,7 @@ action, NumPy) and the zero action play the same 64 episodes on the C MuJoCo rep
 The training runs in conftest's signal_chain subprocess, started with the session.
 """
 
-from experiments import signal
+from detumble_jax.experiments import signal
 from tools import signal_check
 
 MIN_Z = 3.0  # standard errors of the paired difference, fixed before any run

@@ -48,7 +48,7 @@ def test_flight_conditions_change_only_their_sensors_or_actuators():
   """Each flight condition sets its own values and leaves every other config value as it
   was; flight_all is experiments/flight.py's env; the nominal ones replay Table I."""
   from detumble_jax import actuation, sensing  # pylint: disable=import-outside-toplevel
-  from experiments import flight  # pylint: disable=import-outside-toplevel
+  from detumble_jax.experiments import flight  # pylint: disable=import-outside-toplevel
   cfg = default_config()
   base = cfg.to_dict()
   flat = lambda d: {(g, k): v for g, sub in d.items() if isinstance(sub, dict) for k, v in sub.items()}

@@ -11,7 +11,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from experiments import registry
+from detumble_jax.experiments import registry
 from detumble_jax import checkpoints, eval as eval_lib, experiment, metrics, policy, rundir, runlog, train
 
 

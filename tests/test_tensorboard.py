@@ -52,7 +52,7 @@ def test_a_damaged_event_file_is_an_error(tmp_path):
 
 
 def test_recorder_writes_event_files_and_names_tensorboard(tmp_path, capsys):
-  from experiments import registry  # pylint: disable=import-outside-toplevel
+  from detumble_jax.experiments import registry  # pylint: disable=import-outside-toplevel
   from detumble_jax import runlog  # pylint: disable=import-outside-toplevel
   cfg = registry.load("smoke")
   recorder = runlog.Recorder(cfg, tmp_path, 0, False, None)

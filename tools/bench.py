@@ -66,7 +66,7 @@ def env_steps_per_training_step(p) -> int:
 def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
   """End-to-end PPO env-steps/s (steady epochs) and time to the first training step."""
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
-  from experiments import registry  # pylint: disable=import-outside-toplevel
+  from detumble_jax.experiments import registry  # pylint: disable=import-outside-toplevel
   from detumble_jax import compat, experiment, train  # pylint: disable=import-outside-toplevel
 
   cfg = registry.load("paper")
@@ -133,7 +133,7 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   import jax  # pylint: disable=import-outside-toplevel
   import detumble_jax  # pylint: disable=import-outside-toplevel
-  from experiments import registry  # pylint: disable=import-outside-toplevel
+  from detumble_jax.experiments import registry  # pylint: disable=import-outside-toplevel
   from detumble_jax import experiment, train  # pylint: disable=import-outside-toplevel
   train.set_gpu_xla_flags()
   train.enable_compile_cache()

@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 
-from experiments import signal
+from detumble_jax.experiments import signal
 
 EPISODES = 64  # replayed episodes of the comparison, the protocol's draws 0..63 (seed 0)
 

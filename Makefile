@@ -7,10 +7,10 @@ EXP ?= paper
 ARGS ?=
 INSTALL := $(if $(NO_INSTALL),,install)
 # With an NVIDIA driver present, also jax's CUDA plugin and warp-lang (the `gpu` extra).
-EXTRAS ?= test$(if $(shell command -v nvidia-smi 2>/dev/null),$(comma)gpu)
+EXTRAS ?= test,lint$(if $(shell command -v nvidia-smi 2>/dev/null),$(comma)gpu)
 comma := ,
 
-.PHONY: install test train eval bench scene clean
+.PHONY: install lint test train eval bench scene clean
 
 install: $(VENV)/.installed
 
@@ -19,6 +19,9 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 	$(VENV)/bin/python -m pip install -q --upgrade pip
 	$(VENV)/bin/python -m pip install -q -c constraints.txt -e ".[$(EXTRAS)]"
 	touch $@
+
+lint: $(INSTALL)
+	$(PY) -m ruff check --no-cache .
 
 test: $(INSTALL)
 	JAX_PLATFORMS=cpu $(PY) -m pytest -q --durations=15 tests

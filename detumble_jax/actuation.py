@@ -1,8 +1,8 @@
 """Actuators as flown: on/off thrusters, their errors, a command delay (array functions).
 
 Pure functions of numpy or jax.numpy arrays, of one episode or a block of episodes (leading
-axes), shared by the MJX env and the C MuJoCo replayer. The chain from the env's filtered unit wrench (control.filter_wrench) to the
-wrench on the base, per policy step of dt seconds:
+axes), shared by the MJX env and the C MuJoCo replayer. The chain from the env's filtered
+unit wrench (control.filter_wrench) to the wrench on the base, per policy step of dt seconds:
   1. thrusters: pulse-width modulation. Each axis's valve is open for |u| dt, rounded to
      a multiple of the minimum on-time t_min (the minimum impulse bit is f_max t_min); the
      step's average force is f_max times that on-fraction. The wheels stay continuous.

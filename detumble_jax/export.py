@@ -31,7 +31,7 @@ import sys
 
 import numpy as np
 
-from detumble_jax import control, observe, rundir
+from detumble_jax import observe, rundir
 from detumble_jax import policy as policy_lib
 
 EXIT_BAD_INPUT = 2

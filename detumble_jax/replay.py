@@ -16,7 +16,6 @@ stop are NaN.
 """
 
 import contextlib
-import math
 import types
 from typing import NamedTuple
 

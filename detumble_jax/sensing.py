@@ -1,8 +1,9 @@
 """Sensors as flown: gyro, navigation filter, joint encoders, a lagging target estimate.
 
 Pure array functions (numpy or jax.numpy, arrays.xp_of) shared by the MJX env and the C
-MuJoCo replayer, on one episode's arrays or a block of episodes (leading axes). Every random number comes in as an array of standard normals; the state
-that a sensor carries from one policy step to the next is a SensorState. Per episode:
+MuJoCo replayer, on one episode's arrays or a block of episodes (leading axes). Every random
+number comes in as an array of standard normals; the state that a sensor carries from one
+policy step to the next is a SensorState. Per episode:
 N_EPISODE_NORMALS normals (the gyro's initial bias); per policy step, the reset's
 observation included: N_STEP_NORMALS normals (layout in STEP_*) and the 6 normals of the
 target estimate that observe.observation takes today.

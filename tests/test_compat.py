@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from detumble_jax.experiments import registry
-from detumble_jax import compat, experiment, policy, train
+from detumble_jax import compat, policy, train
 
 
 def test_present_after_import():
-  import detumble_jax.env  # pylint: disable=import-outside-toplevel,unused-import
+  import detumble_jax.env  # noqa: F401  # pylint: disable=import-outside-toplevel,unused-import
   assert callable(jax.device_put_replicated)
 
 

@@ -3,11 +3,10 @@
 import jax
 from jax import numpy as jp
 import mujoco
-from mujoco import mjx
 import numpy as np
 import pytest
 
-from detumble_jax import config as config_lib, control, initial, model as model_lib
+from detumble_jax import config as config_lib, initial, model as model_lib
 from detumble_jax.env import METRIC_KEYS
 
 N_ENVS = 8  # the batch test_baseline steps too: one compile of vmap(step) serves both

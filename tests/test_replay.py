@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from detumble_jax import checkpoints, config as config_lib, env as env_lib, episodes, experiment
+from detumble_jax import checkpoints, config as config_lib, episodes, experiment
 from detumble_jax import initial, model as model_lib, observe, replay, rewards, rows
 from detumble_jax.policy import ZeroPolicy
 

@@ -15,7 +15,8 @@ from tools import build_scene  # noqa: E402
 XML = ROOT / "scenes" / "dual_gen3_satellite.xml"
 ARMS = ("left", "right")
 LINKS = ("base_link", "shoulder", "half_arm_1", "half_arm_2", "forearm", "wrist_1", "wrist_2", "bracelet")
-# Kinova Gen3 figures, typed in from the Kinova Gen3 user guide (docs/modelling.md) (independent of build_scene's table).
+# Kinova Gen3 figures, typed in from the Kinova Gen3 user guide (docs/modelling.md)
+# (independent of build_scene's table).
 LINK_MASS = dict(base_link=1.697, shoulder=1.3773, half_arm_1=1.1636, half_arm_2=1.1636, forearm=0.9302,
                  wrist_1=0.6781, wrist_2=0.6781, bracelet=0.5)
 JOINT_RANGE = {2: 2.2497, 4: 2.5796, 6: 2.0996}

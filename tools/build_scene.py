@@ -16,8 +16,9 @@ import numpy as np
 XML_PATH = Path(__file__).resolve().parents[1] / "scenes" / "dual_gen3_satellite.xml"
 
 # ----------------------------------------------------------------------------------------------------------
-# Kinova Gen3 7-DoF chain (Kinova Gen3 user guide; table in docs/modelling.md). Each body is placed in its parent's frame;
-# every joint rotates about its local z. Quaternions are w x y z (MuJoCo normalises "1 1 0 0").
+# Kinova Gen3 7-DoF chain (Kinova Gen3 user guide; table in docs/modelling.md). Each body is
+# placed in its parent's frame; every joint rotates about its local z. Quaternions are
+# w x y z (MuJoCo normalises "1 1 0 0").
 # ----------------------------------------------------------------------------------------------------------
 GEN3_CHAIN = [
     dict(name="base_link", pos=None, quat=None, range=None, mass=1.697,
@@ -155,7 +156,8 @@ def gripper_xml(p: str, indent: str) -> str:
     return "\n".join([
         f'{indent}<body name="{p}gripper" pos="{fmt(FLANGE_POS)}" quat="{fmt(FLANGE_QUAT)}">',
         f'{indent}  <!-- no joint: rigidly attached to the bracelet flange; z points out of the flange -->',
-        f'{indent}  <inertial pos="0 0 {fmt(GRIPPER_HALF[2])}" mass="{fmt(GRIPPER_MASS)}" diaginertia="{fmt(inertia)}"/>',
+        f'{indent}  <inertial pos="0 0 {fmt(GRIPPER_HALF[2])}" mass="{fmt(GRIPPER_MASS)}" '
+        f'diaginertia="{fmt(inertia)}"/>',
         f'{indent}  <geom name="{p}gripper_geom" type="box" size="{fmt(GRIPPER_HALF)}" pos="0 0 {fmt(GRIPPER_HALF[2])}"'
         f' contype="0" conaffinity="0" rgba="0.2 0.2 0.2 1"/>',
         f'{indent}  <site name="{p}tool" pos="0 0 {fmt(TCP_OFFSET)}" size="0.01" rgba="1 0 0 1"/>',
@@ -190,7 +192,8 @@ def base_xml() -> str:
         '    <body name="base">',
         '      <freejoint name="base_free"/>',
         f'      <inertial pos="0 0 0" mass="{fmt(BASE_MASS)}" diaginertia="{fmt(box_inertia(BASE_MASS, half))}"/>',
-        f'      <geom name="base_geom" type="box" size="{fmt(half)}" contype="0" conaffinity="0" rgba="0.8 0.65 0.3 1"/>',
+        f'      <geom name="base_geom" type="box" size="{fmt(half)}" contype="0" conaffinity="0" '
+        'rgba="0.8 0.65 0.3 1"/>',
         '      <site name="base_com" pos="0 0 0" size="0.02"/>',
         arm_xml("left", "      "),
         arm_xml("right", "      "),
@@ -215,7 +218,8 @@ def target_xml() -> str:
         f'    <body name="target" pos="{fmt((TARGET_X, 0, 0))}">',
         '      <freejoint name="target_free"/>',
         f'      <inertial pos="0 0 0" mass="{fmt(TARGET_MASS)}" diaginertia="{fmt(box_inertia(TARGET_MASS, half))}"/>',
-        f'      <geom name="target_geom" type="box" size="{fmt(half)}" contype="0" conaffinity="0" rgba="0.5 0.55 0.6 1"/>',
+        f'      <geom name="target_geom" type="box" size="{fmt(half)}" contype="0" conaffinity="0" '
+        'rgba="0.5 0.55 0.6 1"/>',
         handle_xml("left"),
         handle_xml("right"),
         '    </body>'])

@@ -52,6 +52,8 @@ def parse_args(argv):
   p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                  help="override a config value by dotted name, e.g. ppo.learning_rate=1e-3")
   p.add_argument("--quiet", action="store_true", help="no progress lines")
+  p.add_argument("--verbose", action="store_true",
+                 help="Warp's module-load lines too (MJX-Warp prints one per module)")
   p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                  help="several processes: process 0's address and a free port "
                       "(default $JAX_COORDINATOR_ADDRESS)")

@@ -1,8 +1,10 @@
 """The run log: metrics.jsonl rows, checkpoints and evaluations at each eval point, the
-best/ checkpoint's score and the progress line.
+best/ checkpoint's score, the training's clock and the progress lines.
 
 Recorder holds Brax PPO's two callbacks for the process that writes the run (policy_params_fn
 saves and evaluates, progress_fn writes the row and the line); NoRecorder those of the others.
+Clock splits the wall time into start-up, compiles and training steps: the progress line's
+rate and ETA count training steps only.
 """
 
 import functools
@@ -10,12 +12,21 @@ import json
 import math
 import os
 import pathlib
+import threading
 import time
+from typing import Optional
 
 from detumble_jax import logging_tb
 
 METRICS_FILE = "metrics.jsonl"
 EVAL_STREAM = 1  # folded into the PPO seed: the evaluations' own key
+# JAX's time spans of a trace, a lowering and a backend compile (or a persistent-cache load)
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
+CACHE_EVENTS = {"/jax/compilation_cache/cache_hits": "hits",
+                "/jax/compilation_cache/cache_misses": "misses"}
+HEARTBEAT_S = 60.0  # a line this often until the first evaluation
 
 
 class TrainingError(ValueError):
@@ -30,6 +41,118 @@ def level_at(cfg, env_steps: int) -> float:
                                         initial.schedule(p.num_timesteps, p.num_envs)))
 
 
+def union_length(spans, lo: float = -math.inf, hi: float = math.inf) -> float:
+  """Seconds covered by the (start, end) spans within [lo, hi]: nested spans (a jit traced
+  inside another's trace) count once."""
+  total, reach = 0.0, lo
+  for start, end in sorted(spans):
+    start, end = max(start, reach), min(end, hi)
+    if end > start:
+      total += end - start
+      reach = end
+  return total
+
+
+class Clock:
+  """A training's wall time: start-up, compiles and training steps.
+
+  JAX reports each trace, lowering and backend compile (or cache load) as a time span
+  (jax.monitoring); the Recorder marks the intervals in which Brax's loop runs training
+  epochs: from the return of its callbacks at one eval point to their call at the next.
+  Training seconds are those intervals less the compiles in them; start-up is the time from
+  `started` to the first training step, the first interval's compiles included.
+  """
+
+  def __init__(self, started: float):
+    self.started = started
+    self.spans = []  # (start, end) wall seconds of each compile event
+    self.cache = {"hits": 0, "misses": 0}  # XLA's persistent-cache lookups
+    self.training_s = 0.0
+    self.start_up = None  # (seconds, compile seconds, cache lookups), at the first eval point
+    self.running_since = None  # start of the interval running now
+
+  def on_span(self, event, start, end, **_):
+    """jax.monitoring's time-span listener."""
+    if event in COMPILE_EVENTS:
+      self.spans.append((start, end))
+
+  def on_event(self, event, **_):
+    """jax.monitoring's event listener."""
+    if event in CACHE_EVENTS:
+      self.cache[CACHE_EVENTS[event]] += 1
+
+  def listen(self):
+    """Registers the listeners (until unlisten)."""
+    import jax  # pylint: disable=import-outside-toplevel
+    jax.monitoring.register_event_time_span_listener(self.on_span)
+    jax.monitoring.register_event_listener(self.on_event)
+
+  def unlisten(self):
+    import jax  # pylint: disable=import-outside-toplevel
+    jax.monitoring.unregister_event_time_span_listener(self.on_span)
+    jax.monitoring.unregister_event_listener(self.on_event)
+
+  def compile_s(self, lo: float = -math.inf, hi: float = math.inf) -> float:
+    """Seconds spent compiling within [lo, hi]."""
+    return union_length(list(self.spans), lo, hi)
+
+  def resume(self, now: float):
+    """Brax's loop goes on training (a callback returns)."""
+    self.running_since = now
+
+  def pause(self, now: float):
+    """An eval point: the interval since resume ends."""
+    if self.running_since is None:
+      return
+    compiling = self.compile_s(self.running_since, now)
+    if self.start_up is None:
+      self.start_up = (self.running_since - self.started + compiling,
+                       self.compile_s(self.started, now), dict(self.cache))
+    self.training_s += max(now - self.running_since - compiling, 0.0)
+    self.running_since = None
+
+  def start_up_line(self) -> str:
+    """'start-up 14.2 s to the first training step (11.0 s of it compiling; XLA cache 12
+    hits, 3 misses)'; after the first eval point."""
+    seconds, compiling, cache = self.start_up
+    looked = (f"; XLA cache {cache['hits']} hits, {cache['misses']} misses"
+              if cache["hits"] or cache["misses"] else "")
+    return (f"start-up {seconds:.1f} s to the first training step ({compiling:.1f} s of it "
+            f"compiling{looked})")
+
+
+def waiting_line(elapsed: float, compile_s: float, first_eval: int) -> str:
+  """The line before the first evaluation: '  2m00s: compiles 48.2 s so far; ...'."""
+  return (f"  {duration(elapsed)} since start, {compile_s:.1f} s of it compiling; the first "
+          f"evaluation comes at {steps_text(first_eval)} env steps")
+
+
+def steps_text(steps: int) -> str:
+  """'196.61M', '12.3k', '256'."""
+  if steps >= 1e6:
+    return f"{steps / 1e6:.2f}M"
+  return f"{steps / 1e3:.1f}k" if steps >= 1e4 else f"{steps}"
+
+
+def rate_text(rate: float) -> str:
+  """'1.38M steps/s', '412k steps/s', '850 steps/s'."""
+  if rate >= 1e6:
+    return f"{rate / 1e6:.2f}M steps/s"
+  return f"{rate / 1e3:.0f}k steps/s" if rate >= 1e4 else f"{rate:.0f} steps/s"
+
+
+def duration(seconds: float) -> str:
+  """'7m40s', '3h05m', '12d04h' (or '-' when not finite)."""
+  if not math.isfinite(seconds):
+    return "-"
+  s = int(seconds)
+  if s < 3600:
+    return f"{s // 60}m{s % 60:02d}s"
+  if s < 86400:
+    return f"{s // 3600}h{s % 3600 // 60:02d}m"
+  return f"{s // 86400}d{s % 86400 // 3600:02d}h"
+
+
 class Recorder:
   """Writes metrics.jsonl and the progress line; checkpoints and evaluates at each eval point.
 
@@ -42,7 +165,10 @@ class Recorder:
   the resumed run's evaluation at its start makes up.
   """
 
-  def __init__(self, cfg, run_dir, done_before, quiet, eval_env, wall_before=0.0):
+  def __init__(self, cfg, run_dir, done_before, quiet, eval_env, wall_before=0.0,
+               started: Optional[float] = None, first_eval: Optional[int] = None):
+    """started: time.time() at the command's start (start-up counts from it; default now);
+    first_eval: env steps of the first eval point, for the lines before it."""
     from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
     self.cfg, self.run_dir, self.done_before, self.quiet = cfg, run_dir, done_before, quiet
     self.eval_env, self.evaluator = eval_env, None
@@ -50,12 +176,29 @@ class Recorder:
     self.best_mngr = checkpoints.manager(run_dir / checkpoints.BEST_DIR, 1)
     self.best_score = best_score(run_dir)
     self.evaluated = {}  # eval metrics of the step just saved, for its progress row
+    self.printed_start_up = False
     self.scalars = logging_tb.ScalarWriter(run_dir)  # TensorBoard events beside metrics.jsonl
     if not quiet:
       print(f"tensorboard --logdir {run_dir}", flush=True)
     self.written = {row_key(r) for r in read_rows(run_dir / METRICS_FILE)}
     self.last_saved = done_before or None  # the newest checkpoint's env steps
     self.t0 = time.time() - wall_before  # wall_s counts on across resumes
+    self.clock = Clock(time.time() if started is None else started)
+    self.clock.listen()
+    self.stop_waiting = threading.Event()
+    self.waiting_lock = threading.Lock()  # no waiting line once the first evaluation's row is in
+    if not quiet and first_eval:
+      threading.Thread(target=self.heartbeat, args=(first_eval,), daemon=True).start()
+
+  def heartbeat(self, first_eval: int):
+    """Prints waiting_line every HEARTBEAT_S until the first evaluation (or close)."""
+    while not self.stop_waiting.wait(HEARTBEAT_S):
+      with self.waiting_lock:
+        if self.stop_waiting.is_set():
+          return
+        now = time.time()
+        print(waiting_line(now - self.clock.started, self.clock.compile_s(hi=now), first_eval),
+              flush=True)
 
   def meta(self, steps) -> dict:
     """A checkpoint's progress metadata at env step `steps`."""
@@ -74,7 +217,9 @@ class Recorder:
         evaluated = self.evaluate(make_policy, params)
         self.keep_if_best(self.done_before, params, self.meta(self.done_before), evaluated)
         self.write_row("eval", self.done_before, evaluated)
+      self.clock.resume(time.time())  # Brax's first training epoch comes next
       return
+    self.clock.pause(time.time())
     steps = self.done_before + int(current_step)
     if not checkpoints.is_finite(checkpoints.params_to_tree(params)):
       kept = (f"the newest checkpoint, env step {self.last_saved}, is intact"
@@ -88,7 +233,10 @@ class Recorder:
     self.keep_if_best(steps, params, meta, self.evaluated)
 
   def close(self):
-    """Closes the checkpoint managers (Orbax's threads and event loops) and the event file."""
+    """Closes the checkpoint managers (Orbax's threads and event loops) and the event file;
+    stops the clock's listeners and the lines before the first evaluation."""
+    self.stop_waiting.set()
+    self.clock.unlisten()
     self.mngr.close()
     self.best_mngr.close()
     self.scalars.close()
@@ -130,8 +278,17 @@ class Recorder:
     if source == "eval":
       metrics, self.evaluated = {**metrics, **self.evaluated}, {}
     row = self.write_row(source, steps, metrics)
-    if row and source == "eval" and not self.quiet:
-      print(progress_line(row, self.cfg.ppo.num_timesteps, self.done_before), flush=True)
+    if source != "eval":
+      return
+    with self.waiting_lock:
+      self.stop_waiting.set()
+    if row and not self.quiet:
+      if self.clock.start_up is not None and not self.printed_start_up:
+        print(self.clock.start_up_line(), flush=True)
+        self.printed_start_up = True
+      rate = (steps - self.done_before) / self.clock.training_s if self.clock.training_s else 0.0
+      print(progress_line(row, self.cfg.ppo.num_timesteps, rate), flush=True)
+    self.clock.resume(time.time())  # Brax's next training epoch comes next
 
   def write_row(self, source, steps, metrics):
     """Appends one metrics.jsonl row (None, writing nothing, if its (source, step) has one)."""
@@ -255,13 +412,13 @@ def _is_scalar(v):
     return False
 
 
-def progress_line(row, total, done_before):
-  """'steps 12.3M/196.6M (6%)  412k steps/s  ETA 7m40s  reward ...  v_deb ...'."""
-  steps, sps = row["env_steps"], row.get("training/sps", 0.0)
-  eta = (total - steps) / sps if sps > 0 else float("nan")
-  eta_txt = f"{int(eta // 60)}m{int(eta % 60):02d}s" if math.isfinite(eta) else "-"
-  return (f"steps {steps / 1e6:.2f}M/{total / 1e6:.2f}M ({100 * steps / total:.0f}%)  "
-          f"{sps / 1e3:.0f}k steps/s  ETA {eta_txt}  "
+def progress_line(row, total, rate):
+  """'steps 12.3M/196.6M (6%)  412k steps/s  ETA 7m40s  reward ...  v_deb ...'; rate: env
+  steps per second of training (Clock: compiles and evaluations excluded)."""
+  steps = row["env_steps"]
+  eta = (total - steps) / rate if rate > 0 else float("nan")
+  return (f"steps {steps_text(steps)}/{steps_text(total)} ({100 * steps / total:.0f}%)  "
+          f"{rate_text(rate)}  ETA {duration(eta)}  "
           f"reward {row.get('eval/episode_reward', float('nan')):.1f}  "
           f"v_deb {row.get('eval/episode_final/v_deb', float('nan')):.2e}  "
           f"w_deb {row.get('eval/episode_final/w_deb', float('nan')):.2e}  "

@@ -20,6 +20,7 @@ import math
 import os
 import pathlib
 import sys
+import time
 from typing import NamedTuple, Optional
 
 from detumble_jax import logging_tb, policy, runlog
@@ -73,21 +74,6 @@ def set_gpu_xla_flags() -> str:
       flags = f"{flags} {flag}".strip()
   os.environ["XLA_FLAGS"] = flags
   return flags
-
-
-def enable_compile_cache() -> str:
-  """Persistent XLA compile cache on accelerators, so that a second start compiles faster.
-
-  Not on the CPU: XLA:CPU's cached AOT results warn about host features at every load.
-  """
-  import jax  # pylint: disable=import-outside-toplevel
-  if jax.default_backend() == "cpu":
-    return ""
-  path = os.environ.get("DETUMBLE_JAX_CACHE",
-                        str(pathlib.Path.home() / ".cache" / "detumble_jax" / "xla"))
-  jax.config.update("jax_compilation_cache_dir", path)
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-  return path
 
 
 def network_factory(net):
@@ -155,17 +141,19 @@ def run(args):
   On several processes, process 0 does all of it and tells the others what to train (or that
   there is nothing); they train it, write nothing and return None.
   """
-  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
+  from detumble_jax import caches, distributed  # pylint: disable=import-outside-toplevel
+  started = time.time()  # the run's start-up counts from here
+  caches.configure_warp(args.verbose)  # before MJX-Warp's first kernel initialises Warp
   with distributed.checkpoints_on_this_process():
-    return follow() if distributed.process_index() != 0 else lead(args)
+    return follow() if distributed.process_index() != 0 else lead(args, started)
 
 
-def lead(args) -> pathlib.Path:
+def lead(args, started: float) -> pathlib.Path:
   """Process 0 (or the only one): starts or resumes the run, and tells the other processes
   when it will not train (refused, or complete); run_dir."""
   from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
   try:
-    run_dir = resume(args) if args.resume else start(args)
+    run_dir = resume(args, started) if args.resume else start(args, started)
   except BaseException:
     distributed.send_stop(refused=True)  # no-op once the plan went: then they are training
     raise
@@ -242,7 +230,7 @@ def write_configs(run_dir, saved: str) -> None:
   checkpoints.write_config(run_dir / checkpoints.BEST_DIR, saved)
 
 
-def start(args) -> pathlib.Path:
+def start(args, started: float) -> pathlib.Path:
   """A new run: checked and built completely, then its directory is created and locked.
 
   Should training fail before its first checkpoint, the directory is left as it was found
@@ -268,7 +256,7 @@ def start(args) -> pathlib.Path:
       try:
         write_configs(run_dir, saved)
         train_with_brax(Training(cfg, run_dir, 0, cfg.ppo.num_timesteps, quiet=args.quiet,
-                                 train_args=train_args, eval_env=eval_env))
+                                 train_args=train_args, eval_env=eval_env, started=started))
       except BaseException:
         remove_if_no_checkpoint(run_dir)
         raise
@@ -363,7 +351,7 @@ def check_network(tree, cfg) -> None:
           f"{want.get(name, 'absent')} in the config")
 
 
-def resume(args) -> pathlib.Path:
+def resume(args, started: float) -> pathlib.Path:
   """Continues a run from its newest intact checkpoint; all checks before any write."""
   from detumble_jax import checkpoints, experiment, rundir  # pylint: disable=import-outside-toplevel
   run_dir = pathlib.Path(args.resume)
@@ -402,7 +390,7 @@ def resume(args) -> pathlib.Path:
     runlog.trim_metrics(run_dir, done_before)
     train_with_brax(Training(cfg, run_dir, done_before, remaining, tree, args.quiet,
                              train_args, eval_env,
-                             wall_before if math.isfinite(wall_before) else 0.0))
+                             wall_before if math.isfinite(wall_before) else 0.0, started))
   return run_dir
 
 
@@ -417,6 +405,14 @@ class Training(NamedTuple):
   train_args: Optional[dict] = None  # ppo_train_args(cfg, done_before), built if None
   eval_env: object = None  # the evaluations' DetumbleEnv (eval_env_config); process 0's
   wall_before: float = 0.0  # wall seconds of the run before it: wall_s counts on
+  started: Optional[float] = None  # time.time() at the command's start (start-up counts from it)
+
+
+def first_eval_step(p, done_before: int, remaining: int, num_evals: int) -> int:
+  """The run's env step at Brax's first eval point: ppo.train's epoch is a whole number of
+  training steps (batch_size x num_minibatches unrolls of unroll_length x action_repeat)."""
+  per_step = p.batch_size * p.num_minibatches * p.unroll_length * p.action_repeat
+  return done_before + math.ceil(remaining / ((num_evals - 1) * per_step)) * per_step
 
 
 def train_with_brax(t: Training) -> None:
@@ -425,10 +421,11 @@ def train_with_brax(t: Training) -> None:
   run_dir None: a process after the first, which records nothing. Process 0 first sends
   the others this plan (on one process, nothing), so that every process trains the same.
   """
-  enable_compile_cache()
+  import jax  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
-  from detumble_jax import checkpoints, compat, distributed, experiment  # pylint: disable=import-outside-toplevel
+  from detumble_jax import caches, checkpoints, compat, distributed, experiment  # pylint: disable=import-outside-toplevel
 
+  found = [caches.enable_xla(jax, jax.default_backend()), caches.configure_warp()]
   cfg, run_dir, p = t.cfg, t.run_dir, t.cfg.ppo
   train_args = ppo_train_args(cfg, t.done_before) if t.train_args is None else t.train_args
   interval = p.num_timesteps / max(p.num_evals - 1, 1)
@@ -436,13 +433,16 @@ def train_with_brax(t: Training) -> None:
   if run_dir is None:
     recorder = runlog.NoRecorder()
   else:
-    recorder = runlog.Recorder(cfg, run_dir, t.done_before, t.quiet, t.eval_env, t.wall_before)
+    recorder = runlog.Recorder(cfg, run_dir, t.done_before, t.quiet, t.eval_env, t.wall_before,
+                               t.started, first_eval_step(p, t.done_before, t.remaining,
+                                                          num_evals))
   with compat.compile_once(), contextlib.closing(recorder):  # the training epoch compiles once
     if run_dir is not None:
       distributed.send_plan(distributed.Plan(experiment.to_json(cfg), t.done_before,
                                              t.remaining, t.restore))
       if not t.quiet:
         print(device_line(cfg), flush=True)
+        print(caches.line(found), flush=True)
     ppo.train(
         run_evals=False, num_timesteps=t.remaining, num_evals=num_evals,
         restore_params=None if t.restore is None else checkpoints.tree_to_params(t.restore),

@@ -134,9 +134,10 @@ def main(argv=None) -> int:
   import jax  # pylint: disable=import-outside-toplevel
   import detumble_jax  # pylint: disable=import-outside-toplevel
   from detumble_jax.experiments import registry  # pylint: disable=import-outside-toplevel
-  from detumble_jax import experiment, train  # pylint: disable=import-outside-toplevel
+  from detumble_jax import caches, experiment, train  # pylint: disable=import-outside-toplevel
   train.set_gpu_xla_flags()
-  train.enable_compile_cache()
+  caches.enable_xla(jax, jax.default_backend())
+  caches.configure_warp(verbose=False)  # before the first env starts Warp
   from detumble_jax import backend  # pylint: disable=import-outside-toplevel
   if args.impl is None:
     args.impl = ["warp", "jax"] if backend.resolve("auto") == "warp" else ["jax"]

@@ -29,6 +29,12 @@ from detumble_jax.runlog import TrainingError
 EXIT_BAD_INPUT = 2
 # Triton GEMM off: 1.04x (H100) and 1.05x (H200) PPO env steps/s (bench/README.md).
 GPU_XLA_FLAGS = ("--xla_gpu_triton_gemm_any=False",)
+# The paper experiment's PPO on a CPU, env steps/s end to end: tools.bench at 256 envs on a
+# 2-core machine (bench/CPU-AMD_EPYC-2core-2026-12-23-ppo.json). A run on the CPU whose
+# budget would take longer than CPU_NOTICE_S at this rate is told so at its start.
+CPU_PPO_ENV_STEPS_PER_S = 1331.0
+CPU_PPO_SOURCE = "bench/CPU-AMD_EPYC-2core-2026-12-23-ppo.json"
+CPU_NOTICE_S = 600.0
 
 
 class UsageError(ValueError):
@@ -181,6 +187,27 @@ def configure(cfg, args) -> None:
   check_device_split(cfg)
 
 
+def cpu_notice(env_steps: int, backend: str) -> list:
+  """On the CPU, for a budget of env_steps that would take over CPU_NOTICE_S there: the
+  lines that say so, with the estimate and the command to try instead; else []."""
+  estimate = env_steps / CPU_PPO_ENV_STEPS_PER_S
+  if backend != "cpu" or estimate <= CPU_NOTICE_S:
+    return []
+  return [f"warning: no GPU found: training on the CPU, where {env_steps / 1e6:.1f}M env steps "
+          f"would take about {runlog.duration(estimate)} (estimated from "
+          f"{CPU_PPO_ENV_STEPS_PER_S:.0f} env steps/s, the PPO rate measured on a 2-core CPU: "
+          f"{CPU_PPO_SOURCE})",
+          "warning: to try the trainer on the CPU: make train EXP=smoke (python -m "
+          "detumble_jax.train --exp smoke), seconds; the paper's budget wants a CUDA GPU"]
+
+
+def warn_on_cpu(env_steps: int) -> None:
+  """Prints cpu_notice on stderr (the backend has started: check_device_split ran)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  for line in cpu_notice(env_steps, jax.default_backend()):
+    print(line, file=sys.stderr, flush=True)
+
+
 def check_device_split(cfg) -> None:
   """ConfigError unless ppo.num_envs and ppo.batch_size divide by the devices that Brax's PPO
   splits them over (every local device of every process), which ppo.train would assert or
@@ -243,6 +270,7 @@ def start(args, started: float) -> pathlib.Path:
   except KeyError as e:
     raise experiment.ConfigError(e.args[0]) from None
   configure(cfg, args)
+  warn_on_cpu(cfg.ppo.num_timesteps)
   saved, train_args, eval_env = prepared(cfg, 0)
   created = args.out is None or not pathlib.Path(args.out).exists()
   try:
@@ -378,6 +406,7 @@ def resume(args, started: float) -> pathlib.Path:
     if remaining <= 0:
       print(f"run {run_dir} is already complete ({done_before} env steps)")
       return run_dir
+    warn_on_cpu(remaining)
     saved, train_args, eval_env = prepared(cfg, done_before)
     # every check has passed: from here on the run directory changes
     if passed:

@@ -1,5 +1,5 @@
-"""The run log's clock and lines and the caches' start line: worked arithmetic on given
-times, and JAX's own compile events."""
+"""The run log's clock and lines, the caches' start line, and the notice of a run on the CPU:
+worked arithmetic on given times, and JAX's own compile events."""
 
 import sys
 import time
@@ -110,6 +110,17 @@ def test_first_eval_step_is_a_whole_number_of_training_steps():
   assert train.first_eval_step(p, 64, 192, 3) == 64 + 96  # ceil(192 / (2 x 32)) = 3 steps
   q = registry.load("paper").ppo
   assert train.first_eval_step(q, 0, q.num_timesteps, q.num_evals) == 19_660_800
+
+
+def test_cpu_notice_for_a_long_budget_only():
+  """The paper's 196.6 M env steps at 1331 env steps/s: 147,700 s, 1 day 17 h."""
+  paper = registry.load("paper").ppo.num_timesteps
+  lines = train.cpu_notice(paper, "cpu")
+  assert len(lines) == 2 and all(line.startswith("warning: ") for line in lines)
+  assert "no GPU found" in lines[0] and "196.6M env steps" in lines[0] and "1d17h" in lines[0]
+  assert train.CPU_PPO_SOURCE in lines[0] and "make train EXP=smoke" in lines[1]
+  assert train.cpu_notice(paper, "gpu") == []
+  assert train.cpu_notice(registry.load("smoke").ppo.num_timesteps, "cpu") == []
 
 
 class _Config:

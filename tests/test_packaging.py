@@ -1,6 +1,7 @@
 """The package as installed: a built wheel holds detumble_jax alone (the experiments and the
 scene inside it) and imports from where it is unpacked; a source checkout imports the same
-names uninstalled; the citation file names the package's version and license."""
+names uninstalled; the citation file names the package's version and license; the README
+(the package's description) stays short."""
 
 import pathlib
 import re
@@ -112,3 +113,7 @@ def test_citation_names_the_packages_version_and_license():
   assert re.search(rf"^version: {re.escape(pyproject_value('version'))}$", cff, re.M)
   assert re.search(rf"^license: {re.escape(pyproject_value('license'))}$", cff, re.M)
   assert 'title: "Learning to Detumble"' in cff and "Belmonte-Baeza" in cff
+
+
+def test_readme_is_at_most_200_lines():
+  assert len((ROOT / "README.md").read_text().splitlines()) <= 200

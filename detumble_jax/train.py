@@ -15,29 +15,30 @@ process 0 alone reads and writes the run directory.
 import argparse
 import contextlib
 import dataclasses
-import functools
 import json
 import math
 import os
 import pathlib
 import sys
 import time
+from typing import NamedTuple, Optional
 
-from detumble_jax import logging_tb, policy, task
+from detumble_jax import logging_tb, policy, runlog, task
+from detumble_jax.runlog import TrainingError
 
 EXIT_BAD_INPUT = 2
-METRICS_FILE = "metrics.jsonl"
-EVAL_STREAM = 1  # folded into the PPO seed: the evaluations' own key
 # Triton GEMM off: 1.04x (H100) and 1.05x (H200) PPO env steps/s (bench/README.md).
 GPU_XLA_FLAGS = ("--xla_gpu_triton_gemm_any=False",)
+# The paper experiment's PPO on a CPU, env steps/s end to end: tools.bench at 256 envs on a
+# 2-core machine (bench/CPU-AMD_EPYC-2core-2026-12-23-ppo.json). A run on the CPU whose
+# budget would take longer than CPU_NOTICE_S at this rate is told so at its start.
+CPU_PPO_ENV_STEPS_PER_S = 1331.0
+CPU_PPO_SOURCE = "bench/CPU-AMD_EPYC-2core-2026-12-23-ppo.json"
+CPU_NOTICE_S = 600.0
 
 
 class UsageError(ValueError):
   """A bad command line."""
-
-
-class TrainingError(ValueError):
-  """A run that cannot go on (its parameters went non-finite)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -58,6 +59,8 @@ def parse_args(argv):
   p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                  help="override a config value by dotted name, e.g. ppo.learning_rate=1e-3")
   p.add_argument("--quiet", action="store_true", help="no progress lines")
+  p.add_argument("--verbose", action="store_true",
+                 help="Warp's module-load lines too (MJX-Warp prints one per module)")
   p.add_argument("--coordinator", default=None, metavar="HOST:PORT",
                  help="several processes: process 0's address and a free port "
                       "(default $JAX_COORDINATOR_ADDRESS)")
@@ -77,21 +80,6 @@ def set_gpu_xla_flags() -> str:
       flags = f"{flags} {flag}".strip()
   os.environ["XLA_FLAGS"] = flags
   return flags
-
-
-def enable_compile_cache() -> str:
-  """Persistent XLA compile cache on accelerators, so that a second start compiles faster.
-
-  Not on the CPU: XLA:CPU's cached AOT results warn about host features at every load.
-  """
-  import jax  # pylint: disable=import-outside-toplevel
-  if jax.default_backend() == "cpu":
-    return ""
-  path = os.environ.get("DETUMBLE_JAX_CACHE",
-                        str(pathlib.Path.home() / ".cache" / "detumble_jax" / "xla"))
-  jax.config.update("jax_compilation_cache_dir", path)
-  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-  return path
 
 
 def network_factory(net, privileged_critic=False):
@@ -130,279 +118,31 @@ def scale_layer(params, path, scale):
   return jax.tree_util.tree_map_with_path(lambda keys, x: x * scale if under(keys) else x, params)
 
 
-def ppo_train_args(cfg) -> dict:
-  """ppo.train's env, wrapper, networks and ppo values; callers add the budget and evals."""
+def ppo_train_args(cfg, done_before: int = 0) -> dict:
+  """ppo.train's env, wrapper, networks and ppo values for a training that starts at env
+  step done_before of the run (the curriculum's start); callers add the budget and evals."""
   from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
   from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
-  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints, initial  # pylint: disable=import-outside-toplevel
   ppo = {k: v for k, v in cfg.ppo.items() if k not in ("num_timesteps", "num_evals")}
   ppo["normalize_observations_std_eps"] = checkpoints.NORMALIZER_STD_EPS
-  return dict(environment=DetumbleEnv(cfg.env), episode_length=cfg.env.timing.episode_steps,
+  env = DetumbleEnv(cfg.env, initial.schedule(cfg.ppo.num_timesteps, cfg.ppo.num_envs,
+                                              done_before))
+  return dict(environment=env, episode_length=cfg.env.timing.episode_steps,
               wrap_env_fn=wrap_for_training,
               network_factory=network_factory(cfg.network, cfg.env.observation.privileged_critic),
               **ppo)
 
 
-def schedule(cfg, done_steps: int):
-  """Sets the curriculum fields of the env config for a run that has done_steps already."""
-  p = cfg.ppo
-  cfg.env.curriculum.total_steps_per_env = max(1, p.num_timesteps // p.num_envs)
-  cfg.env.curriculum.start_steps_per_env = done_steps // p.num_envs
-
-
-def level_at(cfg, env_steps: int) -> float:
-  """Training curriculum level after env_steps environment steps of the run."""
-  from detumble_jax import initial  # pylint: disable=import-outside-toplevel
-  return float(initial.curriculum_level(env_steps / cfg.ppo.num_envs, cfg.env))
-
-
-class Recorder:
-  """Writes metrics.jsonl and the progress line; checkpoints and evaluates at each eval point.
-
-  Brax evaluates before its first training step, so its evaluator's compile (38 s of the
-  paper run's first 100 s on an H100) delayed that step; here Brax runs no evaluation
-  (run_evals=False) and policy_params_fn evaluates with Brax's own Evaluator after each
-  epoch of updates: the first training step waits for its own compile only.
-  Each eval point saves its checkpoint first, then evaluates it, then writes its row: a run
-  killed in between resumes from that checkpoint, whose missing row (and best/ candidacy)
-  the resumed run's evaluation at its start makes up.
-  """
-
-  def __init__(self, cfg, run_dir, done_before, quiet, eval_env, wall_before=0.0):
-    from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
-    self.cfg, self.run_dir, self.done_before, self.quiet = cfg, run_dir, done_before, quiet
-    self.eval_env, self.evaluator = eval_env, None
-    self.mngr = checkpoints.manager(run_dir, cfg.run.keep_checkpoints)
-    self.best_mngr = checkpoints.manager(run_dir / checkpoints.BEST_DIR, 1)
-    self.best_score = best_score(run_dir)
-    self.evaluated = {}  # eval metrics of the step just saved, for its progress row
-    self.scalars = logging_tb.ScalarWriter(run_dir)  # TensorBoard events beside metrics.jsonl
-    if not quiet:
-      print(f"tensorboard --logdir {run_dir}", flush=True)
-    self.written = {row_key(r) for r in read_rows(run_dir / METRICS_FILE)}
-    self.last_saved = done_before or None  # the newest checkpoint's env steps
-    self.t0 = time.time() - wall_before  # wall_s counts on across resumes
-
-  def meta(self, steps) -> dict:
-    """A checkpoint's progress metadata at env step `steps`."""
-    return {"env_steps": steps, "num_timesteps": self.cfg.ppo.num_timesteps,
-            "curriculum_level": level_at(self.cfg, steps), "wall_s": time.time() - self.t0}
-
-  def save(self, current_step, make_policy, params):
-    """policy_params_fn: an Orbax checkpoint and an evaluation at every eval point after the
-    start; at a resumed run's start, the evaluation its checkpoint has no row for.
-
-    TrainingError (nothing saved) for non-finite parameters.
-    """
-    from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
-    if current_step == 0:
-      if self.done_before and ("eval", self.done_before) not in self.written:
-        evaluated = self.evaluate(make_policy, params)
-        self.keep_if_best(self.done_before, params, self.meta(self.done_before), evaluated)
-        self.write_row("eval", self.done_before, evaluated)
-      return
-    steps = self.done_before + int(current_step)
-    if not checkpoints.is_finite(checkpoints.params_to_tree(params)):
-      kept = (f"the newest checkpoint, env step {self.last_saved}, is intact"
-              if self.last_saved else "no checkpoint was saved")
-      raise TrainingError(f"training diverged: the parameters at env step {steps} are not "
-                          f"finite and were not saved; {kept}")
-    meta = self.meta(steps)
-    checkpoints.save(self.mngr, steps, params, meta)
-    self.last_saved = steps
-    self.evaluated = self.evaluate(make_policy, params)
-    self.keep_if_best(steps, params, meta, self.evaluated)
-
-  def close(self):
-    """Closes the checkpoint managers (Orbax's threads and event loops) and the event file."""
-    self.mngr.close()
-    self.best_mngr.close()
-    self.scalars.close()
-
-  def evaluate(self, make_policy, params) -> dict:
-    """Brax's evaluation (deterministic policy per ppo.deterministic_eval) on fresh eval episodes."""
-    import jax  # pylint: disable=import-outside-toplevel
-    from brax.training import acting  # pylint: disable=import-outside-toplevel
-    from detumble_jax import compat  # pylint: disable=import-outside-toplevel
-    from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
-    p = self.cfg.ppo
-    if self.evaluator is None:  # built at the first eval point, so its compile comes after the first epoch
-      episode_steps = self.cfg.env.timing.episode_steps
-      self.evaluator = compat.committed_evaluator(acting.Evaluator)(
-          wrap_for_training(self.eval_env, episode_steps, p.action_repeat),
-          functools.partial(make_policy, deterministic=p.deterministic_eval),
-          num_eval_envs=p.num_eval_envs, episode_length=episode_steps,
-          action_repeat=p.action_repeat,
-          key=jax.random.fold_in(jax.random.PRNGKey(p.seed), EVAL_STREAM))
-    return self.evaluator.run_evaluation(params, {})
-
-  def keep_if_best(self, steps, params, meta, evaluated):
-    """Makes the checkpoint just evaluated best/'s only one when its evaluation beats the
-    others (an evaluation with an unstable episode never does: evaluation_score)."""
-    from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
-    score = evaluation_score(evaluated)
-    if score < self.best_score:
-      self.best_score = score
-      if steps in self.best_mngr.all_steps():  # from a timeline a resume fell back before
-        self.best_mngr.delete(steps)
-      checkpoints.save(self.best_mngr, steps, params, {**meta, "paper_ratio": score})
-      checkpoints.delete_steps_except(self.best_mngr, steps)
-
-  def progress(self, current_step, metrics):
-    """progress_fn: one JSON line per eval point (or training log) and a progress line."""
-    steps = self.done_before + int(current_step)
-    # Brax's training-episode logger reports 'episode/...' keys; eval points 'training/...'
-    source = "train" if any(k.startswith("episode/") for k in metrics) else "eval"
-    if source == "eval":
-      metrics, self.evaluated = {**metrics, **self.evaluated}, {}
-    row = self.write_row(source, steps, metrics)
-    if row and source == "eval" and not self.quiet:
-      print(progress_line(row, self.cfg.ppo.num_timesteps, self.done_before), flush=True)
-
-  def write_row(self, source, steps, metrics):
-    """Appends one metrics.jsonl row (None, writing nothing, if its (source, step) has one)."""
-    if (source, steps) in self.written:
-      return None
-    row = {"source": source, "env_steps": steps, "wall_s": time.time() - self.t0,
-           "curriculum_level": level_at(self.cfg, steps)}
-    row.update({k: float(v) for k, v in metrics.items() if _is_scalar(v)})
-    with open(self.run_dir / METRICS_FILE, "a") as f:
-      f.write(json.dumps(row) + "\n")
-    self.scalars.write(row)
-    self.written.add((source, steps))
-    return row
-
-
-class NoRecorder:
-  """The callbacks of the processes after the first, which record nothing.
-
-  Brax calls policy_params_fn on every process at the start (and progress_fn for logged
-  training episodes); after each epoch, both on process 0 only (ppo.train: process_id != 0
-  skips them). Neither holds a collective, so skipping them holds no process up.
-  """
-
-  def save(self, *args):
-    """policy_params_fn: nothing."""
-
-  def progress(self, *args):
-    """progress_fn: nothing."""
-
-  def close(self):
-    """Nothing to close."""
-
-
-def evaluation_score(evaluated) -> float:
-  """The paper ratio of an evaluation's mean final residuals; inf (a failure) when any
-  episode was unstable or a residual is missing or non-finite.
-
-  The env reports an unstable episode's final residuals as 0 (it never reaches the last
-  step, and non-finite values read 0), so they would otherwise look perfect.
-  """
-  from detumble_jax import metrics  # pylint: disable=import-outside-toplevel
-  unstable = _float(evaluated.get("eval/episode_unstable"))
-  finals = {k: _float(evaluated.get(f"eval/episode_final/{k}")) for k in metrics.RESIDUALS}
-  values = [unstable, *finals.values()]
-  if not all(math.isfinite(v) for v in values) or unstable > 0:
-    return math.inf
-  score = metrics.paper_ratio(finals)
-  return score if math.isfinite(score) else math.inf
-
-
-def _float(v) -> float:
-  """float(v), NaN for None or a non-number."""
-  try:
-    return float(v)
-  except (TypeError, ValueError):
-    return math.nan
-
-
-def row_key(row) -> tuple:
-  """(source, env_steps): what makes a metrics row unique."""
-  return row.get("source"), row.get("env_steps")
-
-
-def read_rows(path) -> list:
-  """The rows of a metrics.jsonl ([] if absent); lines that are not a JSON object are
-  skipped (a run killed mid-write leaves a partial last line)."""
-  path = pathlib.Path(path)
-  if not path.is_file():
-    return []
-  rows = []
-  for line in path.read_text().splitlines():
-    try:
-      row = json.loads(line)
-    except json.JSONDecodeError:
-      continue
-    if isinstance(row, dict):
-      rows.append(row)
-  return rows
-
-
-def rows_up_to(rows, env_steps) -> list:
-  """The rows at or before env_steps, the first of each (source, env_steps) only."""
-  kept, seen = [], set()
-  for row in rows:
-    steps = row.get("env_steps")
-    if isinstance(steps, int) and steps <= env_steps and row_key(row) not in seen:
-      kept.append(row)
-      seen.add(row_key(row))
-  return kept
-
-
-def trim_metrics(run_dir, env_steps) -> int:
-  """Rewrites metrics.jsonl (atomically) without the rows after env_steps, which a resume
-  from that step writes again, and without duplicates; returns the rows dropped."""
-  path = pathlib.Path(run_dir) / METRICS_FILE
-  rows = read_rows(path)
-  kept = rows_up_to(rows, env_steps)
-  if not path.is_file() or (kept == rows and len(rows) == len(path.read_text().splitlines())):
-    return 0
-  tmp = path.with_name(f".{METRICS_FILE}.tmp-{os.getpid()}")
-  tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
-  os.replace(tmp, path)
-  return len(rows) - len(kept)
-
-
-def best_score(run_dir) -> float:
-  """The paper ratio of the run's best/ checkpoint so far (inf when it has none)."""
-  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
-  try:
-    meta = checkpoints.latest_meta(pathlib.Path(run_dir) / checkpoints.BEST_DIR)
-  except checkpoints.CheckpointError:
-    return math.inf
-  score = _float(meta.get("paper_ratio", math.inf))
-  return score if math.isfinite(score) else math.inf
-
-
-def _is_scalar(v):
-  try:
-    return math.isfinite(float(v))
-  except (TypeError, ValueError):
-    return False
-
-
-def progress_line(row, total, done_before):
-  """'steps 12.3M/196.6M (6%)  412k steps/s  ETA 7m40s  reward ...  v_deb ...'."""
-  steps, sps = row["env_steps"], row.get("training/sps", 0.0)
-  eta = (total - steps) / sps if sps > 0 else float("nan")
-  eta_txt = f"{int(eta // 60)}m{int(eta % 60):02d}s" if math.isfinite(eta) else "-"
-  return (f"steps {steps / 1e6:.2f}M/{total / 1e6:.2f}M ({100 * steps / total:.0f}%)  "
-          f"{sps / 1e3:.0f}k steps/s  ETA {eta_txt}  "
-          f"reward {row.get('eval/episode_reward', float('nan')):.1f}  "
-          f"v_deb {row.get('eval/episode_final/v_deb', float('nan')):.2e}  "
-          f"w_deb {row.get('eval/episode_final/w_deb', float('nan')):.2e}  "
-          f"level {row['curriculum_level']:.2f}")
-
-
 def eval_env_config(cfg):
   """The evaluations' env config: the full distribution, the same at every resume point.
 
-  The curriculum's start would be a constant of the evaluator's program (via reset's
-  progress), so a resumed run would miss the compile cache and compile it again.
+  Its env takes no schedule: the curriculum's start would be a constant of the evaluator's
+  program (via reset's progress), so a resumed run would miss the compile cache and compile
+  it again.
   """
   c = cfg.env.copy_and_resolve_references()
   c.curriculum.fixed_level = 1.0
-  c.curriculum.start_steps_per_env = 0
   return c
 
 
@@ -412,17 +152,19 @@ def run(args):
   On several processes, process 0 does all of it and tells the others what to train (or that
   there is nothing); they train it, write nothing and return None.
   """
-  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
+  from detumble_jax import caches, distributed  # pylint: disable=import-outside-toplevel
+  started = time.time()  # the run's start-up counts from here
+  caches.configure_warp(args.verbose)  # before MJX-Warp's first kernel initialises Warp
   with distributed.checkpoints_on_this_process():
-    return follow() if distributed.process_index() != 0 else lead(args)
+    return follow() if distributed.process_index() != 0 else lead(args, started)
 
 
-def lead(args) -> pathlib.Path:
+def lead(args, started: float) -> pathlib.Path:
   """Process 0 (or the only one): starts or resumes the run, and tells the other processes
   when it will not train (refused, or complete); run_dir."""
   from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
   try:
-    run_dir = resume(args) if args.resume else start(args)
+    run_dir = resume(args, started) if args.resume else start(args, started)
   except BaseException:
     distributed.send_stop(refused=True)  # no-op once the plan went: then they are training
     raise
@@ -435,8 +177,8 @@ def follow() -> None:
   from detumble_jax import distributed, experiment  # pylint: disable=import-outside-toplevel
   plan = distributed.receive_plan()
   cfg = experiment.from_dict(json.loads(plan.config))
-  train_with_brax(cfg, None, plan.done_before, plan.remaining, plan.restore, True,
-                  ppo_train_args(cfg), None)
+  train_with_brax(Training(cfg, None, plan.done_before, plan.remaining, plan.restore,
+                           quiet=True))
 
 
 def configure(cfg, args) -> None:
@@ -448,6 +190,27 @@ def configure(cfg, args) -> None:
     cfg.ppo.seed = args.seed
   experiment.validate(cfg)
   check_device_split(cfg)
+
+
+def cpu_notice(env_steps: int, backend: str) -> list:
+  """On the CPU, for a budget of env_steps that would take over CPU_NOTICE_S there: the
+  lines that say so, with the estimate and the command to try instead; else []."""
+  estimate = env_steps / CPU_PPO_ENV_STEPS_PER_S
+  if backend != "cpu" or estimate <= CPU_NOTICE_S:
+    return []
+  return [f"warning: no GPU found: training on the CPU, where {env_steps / 1e6:.1f}M env steps "
+          f"would take about {runlog.duration(estimate)} (estimated from "
+          f"{CPU_PPO_ENV_STEPS_PER_S:.0f} env steps/s, the PPO rate measured on a 2-core CPU: "
+          f"{CPU_PPO_SOURCE})",
+          "warning: to try the trainer on the CPU: make train EXP=smoke (python -m "
+          "detumble_jax.train --exp smoke), seconds; the paper's budget wants a CUDA GPU"]
+
+
+def warn_on_cpu(env_steps: int) -> None:
+  """Prints cpu_notice on stderr (the backend has started: check_device_split ran)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  for line in cpu_notice(env_steps, jax.default_backend()):
+    print(line, file=sys.stderr, flush=True)
 
 
 def check_device_split(cfg) -> None:
@@ -488,10 +251,7 @@ def prepared(cfg, done_before: int):
   steps: the envs are built here, so that a scene error comes before anything is written."""
   from detumble_jax import experiment  # pylint: disable=import-outside-toplevel
   from detumble_jax.env import DetumbleEnv  # pylint: disable=import-outside-toplevel
-  schedule(cfg, 0)
-  saved = experiment.to_json(cfg)
-  schedule(cfg, done_before)
-  return saved, ppo_train_args(cfg), DetumbleEnv(eval_env_config(cfg))
+  return experiment.to_json(cfg), ppo_train_args(cfg, done_before), DetumbleEnv(eval_env_config(cfg))
 
 
 def write_configs(run_dir, saved: str) -> None:
@@ -502,19 +262,20 @@ def write_configs(run_dir, saved: str) -> None:
   checkpoints.write_config(run_dir / checkpoints.BEST_DIR, saved)
 
 
-def start(args) -> pathlib.Path:
+def start(args, started: float) -> pathlib.Path:
   """A new run: checked and built completely, then its directory is created and locked.
 
   Should training fail before its first checkpoint, the directory is left as it was found
   (removed if this run created it): there is nothing to resume.
   """
-  from experiments import registry  # pylint: disable=import-outside-toplevel
+  from detumble_jax.experiments import registry  # pylint: disable=import-outside-toplevel
   from detumble_jax import experiment, rundir  # pylint: disable=import-outside-toplevel
   try:
     cfg = registry.load(args.exp)
   except KeyError as e:
     raise experiment.ConfigError(e.args[0]) from None
   configure(cfg, args)
+  warn_on_cpu(cfg.ppo.num_timesteps)
   saved, train_args, eval_env = prepared(cfg, 0)
   created = args.out is None or not pathlib.Path(args.out).exists()
   try:
@@ -527,8 +288,8 @@ def start(args) -> pathlib.Path:
         raise FileExistsError(f"directory {run_dir} is not empty (use --resume to continue it)")
       try:
         write_configs(run_dir, saved)
-        train_with_brax(cfg, run_dir, 0, cfg.ppo.num_timesteps, None, args.quiet,
-                        train_args, eval_env)
+        train_with_brax(Training(cfg, run_dir, 0, cfg.ppo.num_timesteps, quiet=args.quiet,
+                                 train_args=train_args, eval_env=eval_env, started=started))
       except BaseException:
         remove_if_no_checkpoint(run_dir)
         raise
@@ -538,7 +299,7 @@ def start(args) -> pathlib.Path:
   return run_dir
 
 
-RUN_OUTPUTS = ("config.json", "best", "checkpoints", "metrics.jsonl", "training_curve.png")
+RUN_OUTPUTS = ("config.json", "best", "checkpoints", runlog.METRICS_FILE, "training_curve.png")
 
 
 def remove_if_no_checkpoint(run_dir) -> None:
@@ -626,7 +387,7 @@ def check_network(tree, cfg) -> None:
           f"{want.get(name, 'absent')} in the config")
 
 
-def resume(args) -> pathlib.Path:
+def resume(args, started: float) -> pathlib.Path:
   """Continues a run from its newest intact checkpoint; all checks before any write."""
   from detumble_jax import checkpoints, experiment, rundir  # pylint: disable=import-outside-toplevel
   run_dir = pathlib.Path(args.resume)
@@ -641,7 +402,7 @@ def resume(args) -> pathlib.Path:
     if "paper_ratio" in meta:
       raise checkpoints.CheckpointError(
           f"{run_dir} holds a best/ checkpoint, not a run (resume the run it came from)")
-    done_before, wall_before = meta.get("env_steps"), _float(meta.get("wall_s", 0.0))
+    done_before, wall_before = meta.get("env_steps"), runlog.to_float(meta.get("wall_s", 0.0))
     if not isinstance(done_before, int) or done_before != step:
       raise checkpoints.CheckpointError(
           f"checkpoint {run_dir / checkpoints.CKPT_DIR / str(step)} has no valid env_steps")
@@ -653,6 +414,7 @@ def resume(args) -> pathlib.Path:
     if remaining <= 0:
       print(f"run {run_dir} is already complete ({done_before} env steps)")
       return run_dir
+    warn_on_cpu(remaining)
     saved, train_args, eval_env = prepared(cfg, done_before)
     # every check has passed: from here on the run directory changes
     if passed:
@@ -662,47 +424,73 @@ def resume(args) -> pathlib.Path:
       print(f"warning: {run_dir}: checkpoint {skipped} passed over, moved to "
             f"{checkpoints.UNREADABLE_DIR}/; resuming from env step {step}", file=sys.stderr)
     write_configs(run_dir, saved)
-    trim_metrics(run_dir, done_before)
-    train_with_brax(cfg, run_dir, done_before, remaining, tree, args.quiet, train_args,
-                    eval_env, wall_before if math.isfinite(wall_before) else 0.0)
+    runlog.trim_metrics(run_dir, done_before)
+    train_with_brax(Training(cfg, run_dir, done_before, remaining, tree, args.quiet,
+                             train_args, eval_env,
+                             wall_before if math.isfinite(wall_before) else 0.0, started))
   return run_dir
 
 
-def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet, train_args, eval_env,
-                    wall_before=0.0):
+class Training(NamedTuple):
+  """One ppo.train of a run: what train_with_brax trains, from where, and where it records."""
+  cfg: object  # the checked experiment config (ConfigDict)
+  run_dir: Optional[pathlib.Path]  # None: a process after the first, which records nothing
+  done_before: int  # env steps of the run before this training (a resume's checkpoint)
+  remaining: int  # env steps to train
+  restore: Optional[dict] = None  # the checkpoint tree to continue from; None: a fresh start
+  quiet: bool = False  # no progress lines
+  train_args: Optional[dict] = None  # ppo_train_args(cfg, done_before), built if None
+  eval_env: object = None  # the evaluations' DetumbleEnv (eval_env_config); process 0's
+  wall_before: float = 0.0  # wall seconds of the run before it: wall_s counts on
+  started: Optional[float] = None  # time.time() at the command's start (start-up counts from it)
+
+
+def first_eval_step(p, done_before: int, remaining: int, num_evals: int) -> int:
+  """The run's env step at Brax's first eval point: ppo.train's epoch is a whole number of
+  training steps (batch_size x num_minibatches unrolls of unroll_length x action_repeat)."""
+  per_step = p.batch_size * p.num_minibatches * p.unroll_length * p.action_repeat
+  return done_before + math.ceil(remaining / ((num_evals - 1) * per_step)) * per_step
+
+
+def train_with_brax(t: Training) -> None:
   """ppo.train on DetumbleEnv with the fresh-reset wrapper; writes the curve at the end.
 
   run_dir None: a process after the first, which records nothing. Process 0 first sends
   the others this plan (on one process, nothing), so that every process trains the same.
   """
-  enable_compile_cache()
+  import jax  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
-  from detumble_jax import checkpoints, compat, distributed, experiment  # pylint: disable=import-outside-toplevel
+  from detumble_jax import caches, checkpoints, compat, distributed, experiment  # pylint: disable=import-outside-toplevel
 
-  p = cfg.ppo
+  found = [caches.enable_xla(jax, jax.default_backend()), caches.configure_warp()]
+  cfg, run_dir, p = t.cfg, t.run_dir, t.cfg.ppo
+  train_args = ppo_train_args(cfg, t.done_before) if t.train_args is None else t.train_args
   interval = p.num_timesteps / max(p.num_evals - 1, 1)
-  num_evals = max(2, math.ceil(remaining / interval) + 1)
+  num_evals = max(2, math.ceil(t.remaining / interval) + 1)
   if run_dir is None:
-    recorder = NoRecorder()
+    recorder = runlog.NoRecorder()
   else:
-    recorder = Recorder(cfg, run_dir, done_before, quiet, eval_env, wall_before)
+    recorder = runlog.Recorder(cfg, run_dir, t.done_before, t.quiet, t.eval_env, t.wall_before,
+                               t.started, first_eval_step(p, t.done_before, t.remaining,
+                                                          num_evals))
   with compat.compile_once(), contextlib.closing(recorder):  # the training epoch compiles once
     if run_dir is not None:
-      distributed.send_plan(distributed.Plan(experiment.to_json(cfg), done_before, remaining,
-                                             restore))
-      if not quiet:
+      distributed.send_plan(distributed.Plan(experiment.to_json(cfg), t.done_before,
+                                             t.remaining, t.restore))
+      if not t.quiet:
         print(device_line(cfg), flush=True)
+        print(caches.line(found), flush=True)
     ppo.train(
-        run_evals=False, num_timesteps=remaining, num_evals=num_evals,
-        restore_params=None if restore is None else checkpoints.tree_to_params(restore),
+        run_evals=False, num_timesteps=t.remaining, num_evals=num_evals,
+        restore_params=None if t.restore is None else checkpoints.tree_to_params(t.restore),
         progress_fn=recorder.progress, policy_params_fn=recorder.save,
-        log_training_metrics=cfg.run.get("log_training_metrics", True),
+        log_training_metrics=cfg.run.log_training_metrics,
         training_metrics_steps=int(interval), **train_args)
   if run_dir is None:
     return
   try:
     from detumble_jax import plots  # pylint: disable=import-outside-toplevel
-    plots.training_curve(run_dir / METRICS_FILE, run_dir / "training_curve.png")
+    plots.training_curve(run_dir / runlog.METRICS_FILE, run_dir / "training_curve.png")
   except (ImportError, OSError, ValueError) as e:  # the results stand without the figure
     print(f"warning: training curve not written: {e}", file=sys.stderr)
 

@@ -11,7 +11,7 @@ paper's. The values were chosen by a sweep on one GPU (tools/sweep.py; bench/REA
 
 from ml_collections import config_dict
 
-from experiments import paper
+from detumble_jax.experiments import paper
 
 ITERATIONS = 125  # 49.2 M env steps
 END_FRACTION = 0.5  # the curriculum's level reaches 1 at 24.6 M env steps

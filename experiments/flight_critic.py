@@ -8,7 +8,7 @@ the flight sensors give (observation.privileged_critic).
 
 from ml_collections import config_dict
 
-from experiments import flight
+from detumble_jax.experiments import flight
 
 
 def config() -> config_dict.ConfigDict:

@@ -9,7 +9,7 @@ the policy sees its estimate of (v_c, w_c) = (P / M, I_c^-1 L_c) and their 1-sig
 
 from ml_collections import config_dict
 
-from experiments import flight_critic
+from detumble_jax.experiments import flight_critic
 
 
 def config() -> config_dict.ConfigDict:

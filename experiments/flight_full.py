@@ -7,7 +7,7 @@ noise is its curriculum level times the flight sensors' (the evaluation's level 
 
 from ml_collections import config_dict
 
-from experiments import flight_estimator, flight_history
+from detumble_jax.experiments import flight_estimator, flight_history
 
 
 def config() -> config_dict.ConfigDict:

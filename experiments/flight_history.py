@@ -7,7 +7,7 @@ velocity's 2 mm/s white noise and difference its rates over 60 ms. The critic se
 
 from ml_collections import config_dict
 
-from experiments import flight
+from detumble_jax.experiments import flight
 
 HISTORY = 4  # frames: 80 ms at 50 Hz
 

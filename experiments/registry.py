@@ -6,8 +6,8 @@ Each config holds `name`, `env` (detumble_jax.config.default_config() with chang
 
 import functools
 
-from experiments import flight, flight_critic, flight_estimator, flight_full, flight_history
-from experiments import fast, paper, paper_rsl, signal, smoke
+from detumble_jax.experiments import fast, flight, flight_critic, flight_estimator, flight_full
+from detumble_jax.experiments import flight_history, paper, paper_rsl, signal, smoke
 
 # the flight variants (docs/experiments.md, "A policy that flies"); each has a `_smoke`
 # version, its env and step with smoke's sizes, that trains end to end on a CPU

@@ -35,8 +35,7 @@ def replay_configs():
   """{name: env config} of the replayer part: the paper experiment's env, then every
   condition of the flight suite applied to it."""
   from detumble_jax import robustness  # pylint: disable=import-outside-toplevel
-  sys.path.insert(0, str(ROOT))
-  from experiments import paper  # pylint: disable=import-outside-toplevel
+  from detumble_jax.experiments import paper  # pylint: disable=import-outside-toplevel
   base = paper.config().env
   return {"paper": base, **{c.name: c.env(base) for c in robustness.FLIGHT_SUITE}}
 

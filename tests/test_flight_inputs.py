@@ -51,10 +51,8 @@ def test_sizes_follow_the_config():
 def test_policy_network_reads_the_policy_entry_and_the_value_network_the_critics():
   """Brax's networks of the flight_full config: the policy's first layer takes the sensors'
   observation alone, the value's the privileged one (shapes only, nothing compiled)."""
-  import sys  # pylint: disable=import-outside-toplevel
   from detumble_jax import train  # pylint: disable=import-outside-toplevel
-  sys.path.insert(0, str(__import__("pathlib").Path(__file__).parents[1]))
-  from experiments import flight_full  # pylint: disable=import-outside-toplevel
+  from detumble_jax.experiments import flight_full  # pylint: disable=import-outside-toplevel
   cfg = flight_full.config()
   shapes = train.network_shapes(cfg)
   n, m = task.observation_size(cfg.env), task.critic_size(cfg.env)

@@ -66,7 +66,7 @@ def env_steps_per_training_step(p) -> int:
 def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
   """End-to-end PPO env-steps/s (steady epochs) and time to the first training step."""
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
-  from experiments import registry  # pylint: disable=import-outside-toplevel
+  from detumble_jax.experiments import registry  # pylint: disable=import-outside-toplevel
   from detumble_jax import compat, experiment, train  # pylint: disable=import-outside-toplevel
 
   cfg = registry.load("paper")
@@ -76,7 +76,6 @@ def bench_ppo(num_envs: int, iterations: int, overrides) -> dict:
     experiment.apply_override(cfg, o)
   per_iter = env_steps_per_training_step(p)
   p.num_timesteps = per_iter * iterations
-  train.schedule(cfg, 0)
   stamps = []
   t0 = time.time()
   with compat.compile_once():  # as train.train_with_brax runs it, training-episode logging included
@@ -134,10 +133,11 @@ def main(argv=None) -> int:
   args = p.parse_args(argv)
   import jax  # pylint: disable=import-outside-toplevel
   import detumble_jax  # pylint: disable=import-outside-toplevel
-  from experiments import registry  # pylint: disable=import-outside-toplevel
-  from detumble_jax import experiment, train  # pylint: disable=import-outside-toplevel
+  from detumble_jax.experiments import registry  # pylint: disable=import-outside-toplevel
+  from detumble_jax import caches, experiment, train  # pylint: disable=import-outside-toplevel
   train.set_gpu_xla_flags()
-  train.enable_compile_cache()
+  caches.enable_xla(jax, jax.default_backend())
+  caches.configure_warp(verbose=False)  # before the first env starts Warp
   from detumble_jax import backend  # pylint: disable=import-outside-toplevel
   if args.impl is None:
     args.impl = ["warp", "jax"] if backend.resolve("auto") == "warp" else ["jax"]

@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 
-from experiments import signal
+from detumble_jax.experiments import signal
 
 EPISODES = 64  # replayed episodes of the comparison, the protocol's draws 0..63 (seed 0)
 
@@ -21,7 +21,6 @@ def trained_params(cfg) -> list:
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
   from detumble_jax import checkpoints, compat, experiment, train  # pylint: disable=import-outside-toplevel
   experiment.validate(cfg)
-  train.schedule(cfg, 0)
   trees = []
   keep = lambda step, _, params: trees.append((int(step), checkpoints.params_to_tree(params)))
   with compat.compile_once():

@@ -216,19 +216,8 @@ class Recorder:
 
   def evaluate(self, make_policy, params) -> dict:
     """Brax's evaluation (deterministic policy per ppo.deterministic_eval) on fresh eval episodes."""
-    import jax  # pylint: disable=import-outside-toplevel
-    from brax.training import acting  # pylint: disable=import-outside-toplevel
-    from detumble_jax import compat  # pylint: disable=import-outside-toplevel
-    from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
-    p = self.cfg.ppo
     if self.evaluator is None:  # built at the first eval point, so its compile comes after the first epoch
-      episode_steps = self.cfg.env.timing.episode_steps
-      self.evaluator = compat.committed_evaluator(acting.Evaluator)(
-          wrap_for_training(self.eval_env, episode_steps, p.action_repeat),
-          functools.partial(make_policy, deterministic=p.deterministic_eval),
-          num_eval_envs=p.num_eval_envs, episode_length=episode_steps,
-          action_repeat=p.action_repeat,
-          key=jax.random.fold_in(jax.random.PRNGKey(p.seed), EVAL_STREAM))
+      self.evaluator = make_evaluator(self.cfg, self.eval_env, make_policy)
     return self.evaluator.run_evaluation(params, {})
 
   def keep_if_best(self, steps, params, meta, evaluated):
@@ -284,6 +273,22 @@ class NoRecorder:
 
   def close(self):
     """Nothing to close."""
+
+
+def make_evaluator(cfg, eval_env, make_policy):
+  """Brax's Evaluator of the in-run evaluations: ppo.num_eval_envs episodes of eval_env, the
+  policy deterministic per ppo.deterministic_eval, its first state committed (compiles once)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  from brax.training import acting  # pylint: disable=import-outside-toplevel
+  from detumble_jax import compat  # pylint: disable=import-outside-toplevel
+  from detumble_jax.wrappers import wrap_for_training  # pylint: disable=import-outside-toplevel
+  p, episode_steps = cfg.ppo, cfg.env.timing.episode_steps
+  return compat.committed_evaluator(acting.Evaluator)(
+      wrap_for_training(eval_env, episode_steps, p.action_repeat),
+      functools.partial(make_policy, deterministic=p.deterministic_eval),
+      num_eval_envs=p.num_eval_envs, episode_length=episode_steps,
+      action_repeat=p.action_repeat,
+      key=jax.random.fold_in(jax.random.PRNGKey(p.seed), EVAL_STREAM))
 
 
 def evaluation_score(evaluated) -> float:

@@ -9,7 +9,7 @@ import json
 from ml_collections import config_dict
 
 from detumble_jax import config as config_lib
-from detumble_jax import policy
+from detumble_jax import policy, switches
 
 
 class ConfigError(ValueError):
@@ -62,6 +62,7 @@ KINDS = {
     "network.policy_hidden": "ints", "network.value_hidden": "ints",
     "network.activation": "str", "network.distribution": "str",
     "network.init_noise_std": "float", "network.policy_head_init_scale": "float",
+    "network.matmul_precision": "str?",
     "ppo.num_timesteps": "int", "ppo.num_envs": "int", "ppo.unroll_length": "int",
     "ppo.batch_size": "int", "ppo.num_minibatches": "int", "ppo.num_updates_per_batch": "int",
     "ppo.action_repeat": "int", "ppo.learning_rate": "float",
@@ -72,10 +73,10 @@ KINDS = {
     "ppo.normalize_observations": "bool", "ppo.reward_scaling": "float",
     "ppo.num_evals": "int", "ppo.num_eval_envs": "int", "ppo.deterministic_eval": "bool",
     "ppo.seed": "int",
-    "run.keep_checkpoints": "int", "run.log_training_metrics": "bool",
+    "run.keep_checkpoints": "int", "run.log_training_metrics": "bool", "run.unroll_gae": "bool",
 }
 OPTIONAL = ("ppo.learning_rate_schedule_min_lr", "ppo.learning_rate_schedule_max_lr",
-            "run.log_training_metrics")
+            "run.log_training_metrics", "network.matmul_precision", "run.unroll_gae")
 SECTIONS = ("env", "network", "ppo", "run")
 # ppo.learning_rate_schedule's values, those of Brax's ppo optimizer.LRSchedule (a test checks
 # them): named here so that checking a config (the evaluator's first step) imports no Brax,
@@ -119,6 +120,8 @@ def check_values(cfg: config_dict.ConfigDict) -> None:
   _one_of("network.activation", net.activation, sorted(policy.ACTIVATIONS))
   _one_of("network.distribution", net.distribution, policy.DISTRIBUTIONS)
   _one_of("ppo.learning_rate_schedule", p.learning_rate_schedule, (None, *LR_SCHEDULES))
+  _one_of("network.matmul_precision", switches.matmul_precision(net),
+          (None, *switches.PRECISIONS))
 
 
 def _one_of(name, value, known):
@@ -188,7 +191,7 @@ LEGACY_VALUES = {
 
 # Network keys added later, with the values that the runs saved before them used.
 LEGACY_NETWORK = {"distribution": "tanh_normal", "init_noise_std": 0.5,
-                  "policy_head_init_scale": 1.0}
+                  "policy_head_init_scale": 1.0, "matmul_precision": None}
 
 
 def from_dict(d: dict) -> config_dict.ConfigDict:

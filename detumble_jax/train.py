@@ -98,7 +98,8 @@ def network_factory(net):
   """The paper's policy and value MLPs for Brax PPO."""
   import jax  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
-  from detumble_jax import compat  # pylint: disable=import-outside-toplevel
+  from detumble_jax import compat, switches  # pylint: disable=import-outside-toplevel
+  precision = switches.matmul_precision(net)  # read now: net is a mutable ConfigDict
 
   def make(*args, **kwargs):
     nets = ppo_networks.make_ppo_networks(
@@ -113,7 +114,10 @@ def network_factory(net):
     scale = net.policy_head_init_scale  # read now: net is a mutable ConfigDict
     init = lambda key: compat.strongly_typed(
         scale_layer(nets.policy_network.init(key), head, scale))
-    return nets.replace(policy_network=dataclasses.replace(nets.policy_network, init=init))
+    policy_network = dataclasses.replace(nets.policy_network, init=init)
+    return nets.replace(
+        policy_network=switches.with_matmul_precision(policy_network, precision),
+        value_network=switches.with_matmul_precision(nets.value_network, precision))
   return make
 
 
@@ -674,7 +678,7 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet, train_
   """
   enable_compile_cache()
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
-  from detumble_jax import checkpoints, compat, distributed, experiment  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints, compat, distributed, experiment, switches  # pylint: disable=import-outside-toplevel
 
   p = cfg.ppo
   interval = p.num_timesteps / max(p.num_evals - 1, 1)
@@ -683,7 +687,8 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet, train_
     recorder = NoRecorder()
   else:
     recorder = Recorder(cfg, run_dir, done_before, quiet, eval_env, wall_before)
-  with compat.compile_once(), contextlib.closing(recorder):  # the training epoch compiles once
+  # compile_once: the training epoch compiles once; switches.applied: cfg's program switches
+  with compat.compile_once(), switches.applied(cfg), contextlib.closing(recorder):
     if run_dir is not None:
       distributed.send_plan(distributed.Plan(experiment.to_json(cfg), done_before, remaining,
                                              restore))

@@ -50,7 +50,9 @@ def config() -> config_dict.ConfigDict:
       init_noise_std=0.5,  # "normal" only
       # the policy's output layer at init, times this: 1 is Brax's lecun_uniform; small
       # values start PPO at about the zero action (Andrychowicz et al. 2021 advise 0.01)
-      policy_head_init_scale=1.0))
+      policy_head_init_scale=1.0,
+      # the networks' matmuls: None is XLA's default; detumble_jax.switches lists the others
+      matmul_precision=None))
   c.ppo = config_dict.ConfigDict(dict(
       num_timesteps=ITERATIONS * NUM_ENVS * UNROLL,
       num_envs=NUM_ENVS,
@@ -85,5 +87,7 @@ def config() -> config_dict.ConfigDict:
   # 38 MB and (tools.bench, a 2-core CPU) 15 ms of host work per training step of
   # 393,216 env steps, while the GPU waits. The evaluation rows carry every reward term and
   # residual without it.
-  c.run = config_dict.ConfigDict(dict(keep_checkpoints=3, log_training_metrics=False))
+  # unroll_gae: Brax's GAE scan traced unrolled (detumble_jax.switches), the same arithmetic.
+  c.run = config_dict.ConfigDict(dict(keep_checkpoints=3, log_training_metrics=False,
+                                      unroll_gae=False))
   return c

@@ -121,10 +121,10 @@ def named_pieces():
 
 
 def bench_ppo(num_envs: int, iterations: int, overrides, exp: str = "paper",
-              split: bool = False) -> dict:
-  """End-to-end PPO env-steps/s (steady epochs) and time to the first training step; with
-  split, the split of the last training steps' wall (split_from_trace) and an evaluation's
-  cost (bench_evaluation)."""
+              split: bool = False, evaluate: bool = True) -> dict:
+  """End-to-end PPO env-steps/s (steady epochs, the traced one left out) and time to the
+  first training step; with split, the split of the last training step's wall
+  (split_from_trace) and, with evaluate, an evaluation's cost (bench_evaluation)."""
   import jax  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
   from experiments import registry  # pylint: disable=import-outside-toplevel
@@ -172,7 +172,8 @@ def bench_ppo(num_envs: int, iterations: int, overrides, exp: str = "paper",
         log_training_metrics=cfg.run.log_training_metrics, training_metrics_steps=per_iter,
         progress_fn=progress, **train.ppo_train_args(cfg))
   sps = [float(m["training/sps"]) for _, _, m in stamps if "training/sps" in m]
-  steady = sps[len(sps) // 2:]  # the later half: the first epoch includes the compile
+  # the later half (the first epoch includes the compile), without the traced epoch
+  steady = sps[len(sps) // 2:profile_after] or sps[len(sps) // 2:]
   out = {"num_envs": num_envs, "iterations": iterations, "env_steps_per_iteration": per_iter,
          "first_epoch_wall_s": stamps[0][0] if stamps else None,
          "env_steps_per_s": sum(steady) / len(steady) if steady else None,
@@ -189,7 +190,8 @@ def bench_ppo(num_envs: int, iterations: int, overrides, exp: str = "paper",
     except Exception as e:  # pylint: disable=broad-except
       out["split"] = {"error": f"{type(e).__name__}: {e}"}
     shutil.rmtree(trace_dir, ignore_errors=True)
-    out["split"]["evaluation"] = bench_evaluation(cfg, make_policy, params, run_iterations)
+    if evaluate:
+      out["split"]["evaluation"] = bench_evaluation(cfg, make_policy, params, run_iterations)
     out["split"].update(wall_shares(out["split"], per_iter))
   return out
 
@@ -227,7 +229,7 @@ def wall_shares(split: dict, per_iter: int) -> dict:
   step_s = split["epoch_wall_s_per_training_step"]
   rollout = wall["rollout"]
   update = sum(wall[k] for k in UPDATE_PIECES)
-  evaluation = split["evaluation"]["s_per_training_step"]
+  evaluation = split.get("evaluation", {}).get("s_per_training_step", 0.0)
   total = step_s + evaluation
   return {"share_of_wall": {"rollout": rollout / total, "update": update / total,
                             "evaluation": evaluation / total,
@@ -514,9 +516,9 @@ def measure(args) -> int:
       print(json.dumps({"impl": env.impl, **run["physics"][-1]}), flush=True)
       (out / name).write_text(json.dumps(result, indent=2))
     for n in args.ppo_envs:
-      for extra in [[], *variants]:
+      for extra in [[], *variants]:  # the evaluation's cost once, with the base
         run["ppo"].append(bench_ppo(n, args.ppo_iterations, [*overrides, *extra], args.exp,
-                                    args.split))
+                                    args.split, evaluate=not extra))
         against_env_alone(run["ppo"][-1], run["physics"])
         print(json.dumps({"impl": env.impl, **run["ppo"][-1]}), flush=True)
         (out / name).write_text(json.dumps(result, indent=2))

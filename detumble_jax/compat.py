@@ -77,6 +77,7 @@ def compile_once():
   acting.Evaluator commits its first state.
   """
   from brax.training import acting  # pylint: disable=import-outside-toplevel
+  ensure_device_put_replicated()  # on jax >= 0.10 reading the attribute raises until then
   saved = jax.device_put_replicated, acting.Evaluator
   jax.device_put_replicated = device_put_replicated_on_pmap_axis
   acting.Evaluator = committed_evaluator(saved[1])

@@ -46,6 +46,19 @@ def test_compile_once_replicates_on_the_pmap_axis_and_is_undone():
   np.testing.assert_array_equal(out["w"], np.arange(4.0)[None].repeat(len(jax.local_devices()), 0))
 
 
+def test_compile_once_in_a_process_that_never_imported_the_env():
+  """compile_once reads jax.device_put_replicated, which jax >= 0.10 raises on until
+  ensure_device_put_replicated has put it back (importing detumble_jax.env does)."""
+  import subprocess  # pylint: disable=import-outside-toplevel
+  import sys  # pylint: disable=import-outside-toplevel
+  code = ("import sys; from detumble_jax import compat\n"
+          "with compat.compile_once(): pass\n"
+          "assert 'detumble_jax.env' not in sys.modules")
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       check=False, env={"JAX_PLATFORMS": "cpu", "PATH": ""})
+  assert out.returncode == 0, out.stderr[-2000:]
+
+
 def test_pmap_axis_is_brax_ppo_s():
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
   assert compat.PMAP_AXIS == ppo._PMAP_AXIS_NAME  # pylint: disable=protected-access

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from experiments import registry
-from detumble_jax import experiment, switches, train
+from detumble_jax import compat, experiment, switches, train
 
 
 class Drift(Env):
@@ -50,7 +50,7 @@ def one_iteration(cfg):
   p = cfg.ppo
   args = {k: v for k, v in p.items() if k not in ("num_timesteps", "num_evals")}
   per_iter = p.batch_size * p.num_minibatches * p.unroll_length
-  with switches.applied(cfg):
+  with compat.compile_once(), switches.applied(cfg):  # as train.train_with_brax runs it
     _, params, _ = ppo.train(environment=Drift(), num_timesteps=per_iter, num_evals=1,
                              run_evals=False, episode_length=cfg.env.timing.episode_steps,
                              network_factory=train.network_factory(cfg.network), **args)

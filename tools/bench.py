@@ -150,9 +150,8 @@ def bench_ppo(num_envs: int, iterations: int, overrides, exp: str = "paper",
       if path.is_file():
         path.unlink()
   stamps = []
-  t0 = time.time()
-
   trace_error = []  # a profiler that fails leaves the rest of the benchmark standing
+  t0 = time.time()
 
   def progress(step, m):
     stamps.append((time.time() - t0, step, dict(m)))

@@ -29,7 +29,7 @@ import json
 from ml_collections import config_dict
 
 from detumble_jax import config as config_lib
-from detumble_jax import policy
+from detumble_jax import policy, switches
 
 
 class ConfigError(ValueError):
@@ -94,7 +94,9 @@ def default_network() -> config_dict.ConfigDict:
       init_noise_std=0.5,  # "normal" only
       # the policy's output layer at init, times this: 1 is Brax's lecun_uniform; small
       # values start PPO at about the zero action (Andrychowicz et al. 2021 advise 0.01)
-      policy_head_init_scale=1.0))
+      policy_head_init_scale=1.0,
+      # the networks' matmul precision (detumble_jax/switches.py; None: XLA's default)
+      matmul_precision=None))
 
 
 def default_ppo() -> config_dict.ConfigDict:
@@ -137,13 +139,17 @@ def default_run() -> config_dict.ConfigDict:
   # 38 MB and (tools.bench, a 2-core CPU) 15 ms of host work per training step of
   # 393,216 env steps, while the GPU waits. The evaluation rows carry every reward term and
   # residual without it.
-  return config_dict.ConfigDict(dict(keep_checkpoints=3, log_training_metrics=False))
+  # unroll_gae: Brax's GAE scan traced unrolled (detumble_jax/switches.py), off
+  return config_dict.ConfigDict(dict(keep_checkpoints=3, log_training_metrics=False,
+                                     unroll_gae=False))
 
 
 SECTIONS = ("env", "network", "ppo", "run")
 DEFAULTS = {"network": default_network, "ppo": default_ppo, "run": default_run}
 # Values that may be None (Brax's default): kind '<kind>?'.
-NULLABLE = ("ppo.learning_rate_schedule", "ppo.max_grad_norm")
+NULLABLE = ("ppo.learning_rate_schedule", "ppo.max_grad_norm", "network.matmul_precision")
+# The kinds of the values whose default is None.
+NONE_DEFAULT_KINDS = {"network.matmul_precision": "str"}
 
 
 def section_kinds() -> dict:
@@ -153,7 +159,8 @@ def section_kinds() -> dict:
   for section, default in DEFAULTS.items():
     for key, value in config_lib.leaves(default()).items():
       dotted = f"{section}.{key}"
-      kinds[dotted] = config_lib.kind_of(value) + ("?" if dotted in NULLABLE else "")
+      kind = NONE_DEFAULT_KINDS[dotted] if value is None else config_lib.kind_of(value)
+      kinds[dotted] = kind + ("?" if dotted in NULLABLE else "")
   return kinds
 
 
@@ -200,6 +207,7 @@ def check_values(cfg: config_dict.ConfigDict) -> None:
   _one_of("network.activation", net.activation, sorted(policy.ACTIVATIONS))
   _one_of("network.distribution", net.distribution, policy.DISTRIBUTIONS)
   _one_of("ppo.learning_rate_schedule", p.learning_rate_schedule, (None, *LR_SCHEDULES))
+  _one_of("network.matmul_precision", net.matmul_precision, (None, *switches.PRECISIONS))
 
 
 def _one_of(name, value, known):
@@ -276,7 +284,8 @@ LEGACY_SETTINGS = {"network.distribution": "tanh_normal", "network.init_noise_st
                    "network.policy_head_init_scale": 1.0,
                    "ppo.learning_rate_schedule_min_lr": 1e-5,
                    "ppo.learning_rate_schedule_max_lr": 1e-2,
-                   "run.log_training_metrics": True}
+                   "run.log_training_metrics": True,
+                   "network.matmul_precision": None, "run.unroll_gae": False}
 
 
 def from_dict(d: dict) -> config_dict.ConfigDict:

@@ -87,7 +87,8 @@ def network_factory(net, privileged_critic=False):
   reads the observation dict's critic entry (task.CRITIC_KEY), the policy its own."""
   import jax  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import networks as ppo_networks  # pylint: disable=import-outside-toplevel
-  from detumble_jax import compat  # pylint: disable=import-outside-toplevel
+  from detumble_jax import compat, switches  # pylint: disable=import-outside-toplevel
+  precision = switches.matmul_precision(net)  # read now: net is a mutable ConfigDict
 
   def make(*args, **kwargs):
     nets = ppo_networks.make_ppo_networks(
@@ -104,7 +105,10 @@ def network_factory(net, privileged_critic=False):
     scale = net.policy_head_init_scale  # read now: net is a mutable ConfigDict
     init = lambda key: compat.strongly_typed(
         scale_layer(nets.policy_network.init(key), head, scale))
-    return nets.replace(policy_network=dataclasses.replace(nets.policy_network, init=init))
+    policy_network = dataclasses.replace(nets.policy_network, init=init)
+    return nets.replace(
+        policy_network=switches.with_matmul_precision(policy_network, precision),
+        value_network=switches.with_matmul_precision(nets.value_network, precision))
   return make
 
 
@@ -460,7 +464,7 @@ def train_with_brax(t: Training) -> None:
   """
   import jax  # pylint: disable=import-outside-toplevel
   from brax.training.agents.ppo import train as ppo  # pylint: disable=import-outside-toplevel
-  from detumble_jax import caches, checkpoints, compat, distributed, experiment  # pylint: disable=import-outside-toplevel
+  from detumble_jax import caches, checkpoints, compat, distributed, experiment, switches  # pylint: disable=import-outside-toplevel
 
   found = [caches.enable_xla(jax, jax.default_backend()), caches.configure_warp()]
   cfg, run_dir, p = t.cfg, t.run_dir, t.cfg.ppo
@@ -473,7 +477,8 @@ def train_with_brax(t: Training) -> None:
     recorder = runlog.Recorder(cfg, run_dir, t.done_before, t.quiet, t.eval_env, t.wall_before,
                                t.started, first_eval_step(p, t.done_before, t.remaining,
                                                           num_evals))
-  with compat.compile_once(), contextlib.closing(recorder):  # the training epoch compiles once
+  # compile_once: the training epoch compiles once; switches.applied: cfg's program switches
+  with compat.compile_once(), switches.applied(cfg), contextlib.closing(recorder):
     if run_dir is not None:
       distributed.send_plan(distributed.Plan(experiment.to_json(cfg), t.done_before,
                                              t.remaining, t.restore))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from detumble_jax import actuation, config as config_lib, control, env as env_lib, observe
-from detumble_jax import rewards, sensing
+from detumble_jax import sensing
 from detumble_jax.observe import Kinematics
 
 DT = 0.02  # s, the policy step

@@ -12,6 +12,11 @@ import threading
 from typing import NamedTuple, Optional
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# One BLAS thread, set before numpy loads, as detumble_jax.eval sets it for its own process:
+# the episode engine's physics threads use the cores, and OpenBLAS threads spin-waiting
+# beside them made test_shipped's 16 episodes take 40 s instead of 5.5 s on 2 cores.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+  os.environ.setdefault(_var, "1")
 # The suite is compile-bound (tiny batches, MJX programs): XLA:CPU's backend optimisations
 # cost a third of each compile and buy little at these sizes.
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()

@@ -142,17 +142,29 @@ def test_wrench_is_clipped_to_f_max_and_tau_max(env, step):
   assert np.all(np.abs(applied) <= limits * (1 + 1e-6))
 
 
-def test_joint_torques_never_exceed_limits(env, step):
-  s = start(env, [0.01, -0.01, 0.01], [-0.05, 0.05, 0.05])
-  limits = np.array([39.0] * 4 + [9.0] * 3 + [39.0] * 4 + [9.0] * 3)
-  rng = np.random.default_rng(1)
-  peak = np.zeros(14)
-  for _ in range(60):
-    a = np.concatenate([np.sign(rng.uniform(-1, 1, 14)), rng.uniform(-1, 1, 6)]).astype(np.float32)
-    s = step(s, a)
-    peak = np.maximum(peak, np.abs(np.asarray(s.pipeline_state.actuator_force[:14])))
-  assert np.all(peak <= limits + 1e-4), peak
-  assert peak.max() > 1.0  # the bang-bang deltas really load the servos
+# The Gen3's torque limits (N m), J1-J4 and J5-J7 of each arm, and its servos' damping
+# (N m s/rad, tools/build_scene.py): kv 30 asks 39 N m at 1.3 rad/s, kv 7.5 asks 9 N m at 1.2.
+TORQUE_LIMITS = np.tile([39.0] * 4 + [9.0] * 3, 2)
+SATURATING_RATE = 8.0  # rad/s on every arm joint, below termination.max_joint_speed (10)
+
+
+def test_joint_torques_saturate_at_their_limits(env, step):
+  """Every arm joint turning at 8 rad/s against its servo, the targets a step ahead: the
+  servos ask for 1.9-4.7 times their limits at the step's last substep (J1-J4; C MuJoCo,
+  the same state), and read exactly the limit; no servo reads more than its limit, and the
+  torque term charges the torques as clipped."""
+  s = start(env, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+  data = s.pipeline_state
+  arm = env.index.arm_qvel
+  s = s.replace(pipeline_state=data.replace(qvel=data.qvel.at[arm].set(SATURATING_RATE)))
+  s2 = step(s, np.concatenate([np.ones(14), np.zeros(6)]).astype(np.float32))
+  tau = np.abs(np.asarray(s2.pipeline_state.actuator_force[:14], np.float64))
+  shoulders = np.tile(np.arange(7) < 4, 2)  # J1-J4, asked 1.9-4.7 times 39 N m
+  np.testing.assert_allclose(tau[shoulders], TORQUE_LIMITS[shoulders], rtol=1e-6)
+  assert np.all(tau <= TORQUE_LIMITS * (1 + 1e-6)), tau
+  assert np.sum(np.isclose(tau, TORQUE_LIMITS, rtol=1e-6)) >= 12, tau  # 13 of 14 in C MuJoCo
+  np.testing.assert_allclose(float(s2.metrics["reward/torque"]),
+                             env.config.reward.w_torque * np.sum(tau ** 2), rtol=1e-5)
 
 
 def test_joint_targets_are_q_plus_scaled_delta(env, step):

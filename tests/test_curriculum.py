@@ -5,7 +5,8 @@ from jax import numpy as jp
 import numpy as np
 import pytest
 
-from detumble_jax import DetumbleEnv, default_config, initial, wrap_for_training
+from detumble_jax import DetumbleEnv, default_config, initial, model as model_lib, observe
+from detumble_jax import wrap_for_training
 
 
 def schedule_config(total_steps_per_env):
@@ -50,23 +51,42 @@ def auto_reset():
   return env, state, jax.jit(wrapped.step)
 
 
-def test_auto_reset_draws_fresh_states_and_carries_progress(auto_reset):
-  """Each new episode of a slot differs from its last, and the level keeps rising."""
+def drawn_velocities(env, state):
+  """(v0, w0) of each slot's target (world, at its CoM), read from the physics state."""
+  qpos, qvel = (np.asarray(x, np.float64) for x in (state.pipeline_state.qpos,
+                                                    state.pipeline_state.qvel))
+  nominal = env.mj_model.body_ipos[env.index.target_body]
+  kin = observe.read_kinematics(qpos, qvel, env.index, model_lib.base_com(env.mj_model),
+                                nominal + np.asarray(state.info["target_com"], np.float64))
+  return kin.v_deb, kin.w_deb
+
+
+def test_auto_reset_draws_fresh_states_at_the_slots_level(auto_reset):
+  """Each new episode of a slot differs from its last, progress carries over, and the target
+  speeds drawn at each auto-reset lie within the level of that slot's progress: level x
+  v_max, level x w_max per axis (uniform within), the level rising 3/14, 6/14, 9/14, 12/14
+  over the four resets (the ramp ends at 0.7 of 20 steps)."""
   episode, n_envs = EPISODE, N_ENVS
   env, state, step = auto_reset
+  ini = env.config.initial
   firsts, levels = [], []
   for t in range(4 * episode):
     state = step(state, jp.zeros((n_envs, 20)))
     if (t + 1) % episode == 0:  # the state after an auto-reset is a fresh episode
-      firsts.append(np.asarray(state.pipeline_state.qvel[:, env.index.target_qvel]))
-      levels.append(np.asarray(state.metrics["curriculum_level"]))
+      firsts.append(drawn_velocities(env, state))
+      levels.append(float(initial.curriculum_level(t + 1, env.config)))
   np.testing.assert_array_equal(np.asarray(state.info["progress"]), 4 * episode)
-  for a, b in zip(firsts, firsts[1:]):
+  np.testing.assert_allclose(levels, np.arange(1, 5) * episode / 14.0, rtol=1e-6)
+  for (a, _), (b, _) in zip(firsts, firsts[1:]):
     assert np.all(np.abs(a - b).max(axis=1) > 0), "a slot replayed its previous initial state"
-  assert np.all(np.diff(np.stack(levels), axis=0) > 0)
-  # the fresh episode's target speed is bounded by its slot's level
-  v = np.abs(firsts[-1][:, :3]).max(axis=1)
-  assert np.all(v > 0)
+  for level, (v0, w0) in zip(levels, firsts):
+    # float32 state: 1e-6 of a bound (1e-8 m/s, 5e-8 rad/s) for the free joint's rounding
+    v_unit, w_unit = v0 / (level * ini.v_max), w0 / (level * ini.w_max)
+    assert np.abs(v_unit).max() <= 1 + 1e-5 and np.abs(w_unit).max() <= 1 + 1e-5, (
+        f"level {level:.3f}: drawn beyond the level's range, v0 / (level v_max) up to "
+        f"{np.abs(v_unit).max():.3f}, w0 / (level w_max) up to {np.abs(w_unit).max():.3f}")
+    # 4 slots x 6 axes uniform in [-1, 1]: these keys give 0.85 to 0.998 at the four resets
+    assert np.abs(np.concatenate([v_unit, w_unit], axis=1)).max() > 0.5, level
 
 
 def test_auto_reset_replaces_only_the_finished_envs(auto_reset):

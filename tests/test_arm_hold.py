@@ -14,19 +14,34 @@ def test_arms_zeroed_from_the_given_step_and_wrench_kept():
   np.testing.assert_array_equal(after[control.N_JOINTS:], np.arange(15.0, 21.0))
 
 
-def test_zero_policy_row_is_its_own_arm_hold_and_terms_add_up():
-  """Zeroing a zero policy's arms changes nothing; the return is the sum of its terms."""
+def arms_only(obs):
+  """Arm commands of +-0.3 that flip sign every step (read from the observed previous
+  action), no wrench."""
+  flip = 1.0 if obs[arm_hold.PREV_ACTION][0] <= 0 else -1.0
+  return np.concatenate([np.full(control.N_JOINTS, 0.3 * flip), np.zeros(control.N_WRENCH)])
+
+
+def test_arm_hold_of_an_arms_only_policy_is_the_zero_policy():
+  """Zeroing the arms of a policy that only moves its arms, from the first step, replays the
+  zero policy's episode exactly; the arms' motion alone changes the residuals, and no
+  internal motion changes the coupled system's angular momentum (no wrench: conserved);
+  the return is the sum of its terms."""
   with episodes.Engine(config_lib.default_config()) as engine:
-    row = arm_hold.episode_means(engine, policy_lib.ZeroPolicy, 1, seed=0)
-    held = arm_hold.episode_means(
-        engine, lambda: arm_hold.with_arms_zeroed(policy_lib.ZeroPolicy(), 0), 1, seed=0)
-  assert row == held
-  terms = sum(v for k, v in row.items() if k.startswith("return/"))
-  np.testing.assert_allclose(row["return"], terms, rtol=1e-9)
-  assert all(0.0 < row[k] < 1.0 for k in ("v_deb", "v_base", "w_deb", "w_base"))
-  # no wrench: the coupled system keeps its angular momentum
-  assert row["|L0|"] > 0.01
-  np.testing.assert_allclose(row["|L_final|"], row["|L0|"], rtol=1e-3)
+    zero = arm_hold.episode_means(engine, policy_lib.ZeroPolicy, 1, seed=0)
+    moving = arm_hold.episode_means(engine, lambda: arms_only, 1, seed=0)
+    held = arm_hold.episode_means(engine, lambda: arm_hold.with_arms_zeroed(arms_only, 0), 1,
+                                  seed=0)
+  assert held == zero
+  # measured: v_deb 1.7 % lower, w_deb 43 % higher than the zero policy's
+  assert all(abs(moving[k] / zero[k] - 1.0) > 1e-2 for k in ("v_deb", "w_deb")), moving
+  for row in (zero, moving):
+    terms = sum(v for k, v in row.items() if k.startswith("return/"))
+    np.testing.assert_allclose(row["return"], terms, rtol=1e-9)
+    assert row["|L0|"] > 0.01
+    # measured 5e-6 (zero) and 8e-6 (arms moving) over 15 s: implicitfast's O(dt) error while
+    # the soft welds catch the target (test_scene)
+    np.testing.assert_allclose(row["|L_final|"], row["|L0|"], rtol=1e-4)
+  assert zero["return/arms"] == 0.0 and moving["return/arms"] < 0.0
 
 
 def test_missing_checkpoint_is_one_line_and_exit_2(tmp_path, capsys):

@@ -126,25 +126,44 @@ def test_replay_matches_mjx_env_with_com_offset(rp_paper, mjx):
   assert_parity(rp, mjx, draw, np.zeros((20, 20)))
 
 
-def test_implausible_state_check_agrees_in_numpy_and_jax(rp):
-  """observe.implausible gives the same verdict on numpy (replay) and jax (env) arrays."""
+def test_implausible_state_check_gives_the_worked_verdicts(rp_paper):
+  """observe.implausible on numpy (replay) and jax (env) arrays: a state beyond any of its
+  limits (1 m/s for the base and the target, their norm; 3 rad/s; 10 rad/s for a joint) or
+  not finite is implausible, one a thousandth inside each limit is not."""
+  rp = rp_paper
   d = mujoco.MjData(rp.model)
   mujoco.mj_resetDataKeyframe(rp.model, d, rp.idx.keyframe)
-  term = rp.cfg.termination
-  cases = {"rest": (0, 0.0), "nan qpos": (None, np.nan), "fast base": (0, 1.5),
-           "fast target spin": (rp.idx.target_qvel[3], 3.5), "fast joint": (rp.idx.arm_qvel[2], 11.0),
-           "just below": (rp.idx.target_qvel[0], 0.99)}
-  for name, (dof, value) in cases.items():
+  term, idx = rp.cfg.termination, rp.idx
+  assert (term.max_body_speed, term.max_body_rate, term.max_joint_speed) == (1.0, 3.0, 10.0)
+  below, above = 1.0 - 1e-3, 1.0 + 1e-3
+  per_axis = 1.0 / np.sqrt(3.0)  # a speed of 1 along the diagonal: each axis 0.577
+  cases = {  # name: (qvel entries {dof: value}, nan qpos, expected verdict)
+      "rest": ({}, False, False),
+      "nan qpos": ({}, True, True),
+      "base just below": ({idx.base_qvel[0]: below}, False, False),
+      "base just above": ({idx.base_qvel[0]: above}, False, True),
+      "target diagonal below": ({idx.target_qvel[i]: below * per_axis for i in range(3)},
+                                False, False),
+      "target diagonal above": ({idx.target_qvel[i]: above * per_axis for i in range(3)},
+                                False, True),
+      "target spin just below": ({idx.target_qvel[3]: 3.0 * below}, False, False),
+      "target spin just above": ({idx.target_qvel[3]: 3.0 * above}, False, True),
+      "base spin just above": ({idx.base_qvel[5]: 3.0 * above}, False, True),
+      "joint just below": ({idx.arm_qvel[2]: -10.0 * below}, False, False),
+      "joint just above": ({idx.arm_qvel[2]: -10.0 * above}, False, True),
+      "nan joint rate": ({idx.arm_qvel[9]: np.nan}, False, True),
+  }
+  for name, (entries, nan_qpos, expected) in cases.items():
     qpos, qvel = np.array(d.qpos), np.zeros(rp.model.nv)
-    if dof is None:
-      qpos[0] = value
-    else:
+    qpos[0] = np.nan if nan_qpos else qpos[0]
+    for dof, value in entries.items():
       qvel[dof] = value
-    kin = observe.read_kinematics(qpos, qvel, rp.idx, rp.base_com, rp.nominal_ipos)
-    jkin = observe.read_kinematics(jp.asarray(qpos), jp.asarray(qvel), rp.idx,
+    kin = observe.read_kinematics(qpos, qvel, idx, rp.base_com, rp.nominal_ipos)
+    jkin = observe.read_kinematics(jp.asarray(qpos), jp.asarray(qvel), idx,
                                    jp.asarray(rp.base_com), jp.asarray(rp.nominal_ipos))
-    expected = bool(observe.implausible(jp.asarray(qpos), jp.asarray(qvel), jkin, rp.idx, term))
-    assert bool(observe.implausible(qpos, qvel, kin, rp.idx, term)) == expected, name
+    assert bool(observe.implausible(qpos, qvel, kin, idx, term)) == expected, f"numpy: {name}"
+    assert bool(observe.implausible(jp.asarray(qpos), jp.asarray(qvel), jkin, idx, term)) == (
+        expected), f"jax: {name}"
 
 
 def test_target_is_compiled_general_and_params_are_restored(rp):

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from experiments import registry
-from detumble_jax import checkpoints, config as config_lib, experiment, metrics, policy, train
+from detumble_jax import checkpoints, config as config_lib, experiment, initial, metrics, policy
+from detumble_jax import train
 
 
 def rows(run_dir):
@@ -87,7 +88,19 @@ def test_checkpoint_loads_into_a_policy_that_acts(smoke_run):
     assert np.all(np.abs(action) <= 1.0)  # the env clips a "normal" policy's mean instead
 
 
-def test_resume_after_first_checkpoint_matches_straight_run(smoke_run, tmp_path):
+TIMING = ("eval/epoch_eval_time", "eval/sps", "eval/walltime")  # wall-clock, not results
+
+
+def evaluation(row) -> dict:
+  """A metrics row's evaluation results (its eval/ fields but the timings)."""
+  return {k: v for k, v in row.items() if k.startswith("eval/") and k not in TIMING}
+
+
+def test_resume_after_first_checkpoint_matches_straight_run(smoke_run, tmp_path, monkeypatch):
+  """Killed while evaluating its first checkpoint, the run resumes from it: the evaluation it
+  makes up is the straight run's row for that checkpoint, value for value (one device, the
+  evaluator's fixed key), its training env starts at the curriculum level the straight run
+  had there, and the rows, checkpoints and best/ are the straight run's."""
   killed = tmp_path / "killed"
   shutil.copytree(smoke_run, killed)
   steps = sorted(int(p.name) for p in (killed / "checkpoints").iterdir() if p.name.isdigit())
@@ -100,17 +113,30 @@ def test_resume_after_first_checkpoint_matches_straight_run(smoke_run, tmp_path)
   (killed / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in kept))
   assert checkpoints.latest(killed)[0] == steps[0]
   wall_before = checkpoints.latest(killed)[2]["wall_s"]
+  built = []  # the envs the resumed run trains on: ppo.train's arguments
+  original = train.ppo_train_args
+  monkeypatch.setattr(train, "ppo_train_args", lambda cfg: built.append(original(cfg)) or built[-1])
   assert train.main(["--resume", str(killed), "--quiet"]) == 0
-  _, _, straight = checkpoints.latest(smoke_run)
-  _, _, resumed = checkpoints.latest(killed)
-  assert resumed["env_steps"] == straight["env_steps"]
-  assert resumed["curriculum_level"] == straight["curriculum_level"]
+  straight = {(r["source"], r["env_steps"]): r for r in rows(smoke_run)}
+  resumed = {(r["source"], r["env_steps"]): r for r in rows(killed)}
+  made_up, want = resumed["eval", steps[0]], straight["eval", steps[0]]
+  assert evaluation(want) and evaluation(made_up) == evaluation(want)
+  assert made_up["curriculum_level"] == want["curriculum_level"] < 1.0  # mid-ramp
+  (args,) = built
+  curriculum = args["environment"].config.curriculum
+  num_envs = checkpoints.read_config(smoke_run)["ppo"]["num_envs"]
+  assert curriculum.start_steps_per_env * num_envs == steps[0]
+  level = float(initial.curriculum_level(curriculum.start_steps_per_env,
+                                         args["environment"].config))
+  assert level == pytest.approx(want["curriculum_level"])
+  _, _, straight_meta = checkpoints.latest(smoke_run)
+  _, _, resumed_meta = checkpoints.latest(killed)
+  assert resumed_meta["env_steps"] == straight_meta["env_steps"]
   # the first checkpoint's row made up, the killed run's later ones written again, once;
   # wall_s counts on
   keys = [(r["source"], r["env_steps"]) for r in rows(killed)]
-  assert len(keys) == len(set(keys)) and sorted(keys) == sorted(
-      (r["source"], r["env_steps"]) for r in rows(smoke_run))
-  assert resumed["wall_s"] > wall_before and rows(killed)[-1]["wall_s"] > wall_before
+  assert len(keys) == len(set(keys)) and sorted(keys) == sorted(straight)
+  assert resumed_meta["wall_s"] > wall_before and rows(killed)[-1]["wall_s"] > wall_before
   assert len(checkpoints.steps(killed / checkpoints.BEST_DIR)) == 1
 
 

@@ -207,15 +207,24 @@ def test_implausibly_fast_state_terminates(env, step):
 
 
 def test_collisions_are_counted(env, step):
-  """Pushing the target into the base face makes the counted pair penetrate."""
+  """n_C, the pairs in penetration, as C MuJoCo counts them on the same state: none at the
+  keyframe; three with the target pushed 10 cm into the base face and 10 cm to the side,
+  into the left arm's shoulder and first half-arm (C MuJoCo from that state: those three 6 to
+  10 cm deep through the step's four substeps, every other pair clear)."""
   s = start(env, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
-  assert float(step(s, jp.zeros(20)).metrics["collisions"]) == 0.0
+  rest = step(s, jp.zeros(20))
+  assert float(rest.metrics["collisions"]) == 0.0
+  assert model_lib.colliding_pairs_cpu(*cpu_data(env, rest)) == 0
   qpos = s.pipeline_state.qpos
-  tx = env.index.target_qpos[0]
+  tx, ty = env.index.target_qpos[0], env.index.target_qpos[1]
   base_face, target_half = 0.5, 0.2  # m: the base is a 1 m cube, the target a 0.4 m cube
   inside = qpos.at[tx].set(base_face + target_half - 0.02)  # 2 cm into the base
+  deep = qpos.at[tx].set(base_face + target_half - 0.1).at[ty].set(0.1)
+  aside = step(s.replace(pipeline_state=s.pipeline_state.replace(qpos=deep)), jp.zeros(20))
+  assert float(aside.metrics["collisions"]) == model_lib.colliding_pairs_cpu(
+      *cpu_data(env, aside)) == 3
+  assert float(aside.metrics["reward/collision"]) == pytest.approx(3 * env.config.reward.w_collision)
   s2 = step(s.replace(pipeline_state=s.pipeline_state.replace(qpos=inside)), jp.zeros(20))
-  assert float(s2.metrics["collisions"]) >= 1.0
   # 6 capsule-box pairs are within bounding-sphere reach here: k = 8 keeps them, k = 1 not
   m, idx = env.mj_model, env.index
   gaps = model_lib.sphere_gaps(np.asarray(s2.pipeline_state.geom_xpos), idx.pair_geoms, m.geom_rbound)
@@ -223,5 +232,3 @@ def test_collisions_are_counted(env, step):
   overflow = lambda k: model_lib.broadphase_overflow(gaps, groups, k)
   assert float(s2.metrics["broadphase_overflow"]) == overflow(env.config.solver.max_geom_pairs)
   assert overflow(config_lib.BROADPHASE_PAIRS) == 0 and overflow(1) > 0
-  assert float(s2.metrics["reward/collision"]) == pytest.approx(
-      env.config.reward.w_collision * float(s2.metrics["collisions"]))

@@ -1,5 +1,6 @@
 """The C MuJoCo replayer: parity with the MJX env, its physics on its own, no JAX on its path."""
 
+import collections
 import pathlib
 import subprocess
 import sys
@@ -153,17 +154,19 @@ def test_implausible_state_check_gives_the_worked_verdicts(rp_paper):
       "joint just above": ({idx.arm_qvel[2]: -10.0 * above}, False, True),
       "nan joint rate": ({idx.arm_qvel[9]: np.nan}, False, True),
   }
+  def verdict(qpos, qvel):
+    xp = jp if isinstance(qpos, jax.Array) else np
+    kin = observe.read_kinematics(qpos, qvel, idx, xp.asarray(rp.base_com),
+                                  xp.asarray(rp.nominal_ipos))
+    return observe.implausible(qpos, qvel, kin, idx, term)
+  jax_verdict = jax.jit(verdict)
   for name, (entries, nan_qpos, expected) in cases.items():
     qpos, qvel = np.array(d.qpos), np.zeros(rp.model.nv)
     qpos[0] = np.nan if nan_qpos else qpos[0]
     for dof, value in entries.items():
       qvel[dof] = value
-    kin = observe.read_kinematics(qpos, qvel, idx, rp.base_com, rp.nominal_ipos)
-    jkin = observe.read_kinematics(jp.asarray(qpos), jp.asarray(qvel), idx,
-                                   jp.asarray(rp.base_com), jp.asarray(rp.nominal_ipos))
-    assert bool(observe.implausible(qpos, qvel, kin, idx, term)) == expected, f"numpy: {name}"
-    assert bool(observe.implausible(jp.asarray(qpos), jp.asarray(qvel), jkin, idx, term)) == (
-        expected), f"jax: {name}"
+    assert bool(verdict(qpos, qvel)) == expected, f"numpy: {name}"
+    assert bool(jax_verdict(jp.asarray(qpos), jp.asarray(qvel))) == expected, f"jax: {name}"
 
 
 def test_target_is_compiled_general_and_params_are_restored(rp):
@@ -427,14 +430,28 @@ def test_engine_counts_the_pairs_in_penetration_as_run_episode(rp_paper):
 
 
 def test_engine_calls_each_shared_function_once_per_lane(rp_paper):
-  """The env step's array functions broadcast over the episode axis: rows.Block runs each
-  on whole lanes, not once per episode."""
+  """The env step's array functions broadcast over the episode axis: rows.Block checks each
+  against the per-episode calls once, on the first lane (2 calls of one episode, 1 of the
+  lane), then runs it once per lane. 4 episodes in 2 lanes of 2, 5 steps: a lane calls the
+  kinematics once at its start and once a step, the first observation and the actuators
+  once, the others once a step; per episode they would be called twice as often."""
+  steps, calls = 5, collections.Counter()
+
+  def counted(name, fn):
+    def call(*args):
+      calls[name] += 1
+      return fn(*args)
+    return call
   with episodes.Engine(rp_paper.cfg) as engine:
+    for name, block in vars(engine.shared).items():
+      block.fn = counted(name, block.fn)
+      block.each = rows.per_row(block.fn)
     draws = [rp_paper.draw(np.random.default_rng(s).random(initial.N_UNIFORMS)) for s in range(4)]
-    engine.block(draws, np.zeros((4, 6, 6)), ZeroPolicy)
-    shared = vars(engine.shared)
-  assert shared and all(fn.broadcasts for fn in shared.values()), \
-      {name: fn.broadcasts for name, fn in shared.items()}
+    engine.block(draws, np.zeros((4, steps + 1, 6)), ZeroPolicy)
+    names = set(vars(engine.shared))
+  per_lane = {"kinematics": 1 + steps, "first_observation": 1, "first_actuators": 1}
+  want = {name: 2 * per_lane.get(name, steps) + 2 for name in names}
+  assert len(names) == 7 and dict(calls) == want
 
 
 def test_block_runs_a_function_on_the_block_only_where_it_broadcasts():

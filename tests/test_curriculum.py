@@ -29,14 +29,26 @@ def test_fixed_level_overrides_schedule():
   assert float(initial.curriculum_level(10**6, cfg)) == 0.25
 
 
-def test_draw_scales_velocities_by_level():
+@pytest.mark.parametrize("xp", [np, jp], ids=["numpy", "jax"])
+def test_draw_maps_each_uniform_onto_its_symmetric_range(xp):
+  """Uniforms 0, 0.25, 0.5, 0.75 and 0.9 on the axes give -1, -0.5, 0, 0.5 and 0.8 of each
+  range (2u - 1), velocities scaled by the level: v0 = 0.5 x 0.01 m/s x those, w0 =
+  0.5 x 0.05 rad/s x those; mass 30 kg x (1 + 0.2 x (-0.5)) = 27 kg; each principal inertia
+  the nominal one x 27 / 30 x (1 + 0.2 s); the CoM 0.02 m x s."""
   cfg = default_config()
-  u = np.full(initial.N_UNIFORMS, 1.0)  # the top of every range
-  d = initial.draw_target(u, 0.5, np.ones(3), cfg)
-  np.testing.assert_allclose(d.v0, 0.5 * cfg.initial.v_max)
-  np.testing.assert_allclose(d.w0, 0.5 * cfg.initial.w_max)
-  assert d.mass == pytest.approx(cfg.platform.target_mass * (1 + cfg.initial.mass_scale))
-  np.testing.assert_allclose(d.com, cfg.initial.com_offset)
+  u = np.array([0.0, 0.25, 0.5,  # v0
+                0.75, 0.9, 0.0,  # w0
+                0.25,  # mass
+                0.5, 0.9, 0.0,  # inertia
+                0.75, 0.25, 0.9])  # CoM
+  nominal = np.array([0.8, 0.9, 1.1])  # kg m^2
+  d = initial.draw_target(xp.asarray(u), 0.5, xp.asarray(nominal), cfg)
+  np.testing.assert_allclose(d.v0, 0.5 * 0.01 * np.array([-1.0, -0.5, 0.0]), atol=1e-9)
+  np.testing.assert_allclose(d.w0, 0.5 * 0.05 * np.array([0.5, 0.8, -1.0]), rtol=1e-6)
+  assert float(d.mass) == pytest.approx(27.0, rel=1e-6)
+  np.testing.assert_allclose(d.inertia, nominal * 0.9 * (1 + 0.2 * np.array([0.0, 0.8, -1.0])),
+                             rtol=1e-6)
+  np.testing.assert_allclose(d.com, 0.02 * np.array([0.5, -0.5, 0.8]), rtol=1e-6)
 
 
 EPISODE, N_ENVS = 3, 4

@@ -294,23 +294,33 @@ def _bad_json(run):
   return run
 
 
-BAD_INPUTS = {  # (run dir, tmp dir) -> arguments before --out
-    "missing checkpoint": lambda run, tmp: ["--checkpoint", tmp / "nowhere"],
-    "corrupt checkpoint": lambda run, tmp: ["--checkpoint", _corrupt(_copy_run(run, tmp / "c"))],
-    "scene mismatch": lambda run, tmp: ["--checkpoint", _mismatched(_copy_run(run, tmp / "m"))],
-    "config not json": lambda run, tmp: ["--checkpoint", _bad_json(_copy_run(run, tmp / "j"))],
-    "zero episodes": lambda run, tmp: ["--checkpoint", run, "--episodes", 0],
-    "negative seed": lambda run, tmp: ["--checkpoint", run, "--seed", -1],
-    "unknown flag": lambda run, tmp: ["--checkpoint", run, "--episodez", 3],
+BAD_INPUTS = {  # (run dir, tmp dir) -> (arguments before --out, what the error line says)
+    "missing checkpoint": lambda run, tmp: (
+        ["--checkpoint", tmp / "nowhere"], f"checkpoint directory {tmp / 'nowhere'} does not exist"),
+    "corrupt checkpoint": lambda run, tmp: (
+        ["--checkpoint", _corrupt(_copy_run(run, tmp / "c"))], "unreadable"),
+    "scene mismatch": lambda run, tmp: (
+        ["--checkpoint", _mismatched(_copy_run(run, tmp / "m"))],
+        "timestep is 0.005, config says 0.002"),
+    "config not json": lambda run, tmp: (
+        ["--checkpoint", _bad_json(_copy_run(run, tmp / "j"))], "config.json is not valid JSON"),
+    "zero episodes": lambda run, tmp: (
+        ["--checkpoint", run, "--episodes", 0], "--episodes must be >= 1, got 0"),
+    "negative seed": lambda run, tmp: (["--checkpoint", run, "--seed", -1],
+                                       "--seed must be >= 0, got -1"),
+    "unknown flag": lambda run, tmp: (["--checkpoint", run, "--episodez", 3],
+                                      "unrecognized arguments: --episodez 3"),
 }
 
 
 @pytest.mark.parametrize("case", sorted(BAD_INPUTS))
 def test_bad_input_is_one_error_line(case, smoke_run, tmp_path, capsys):
   out = tmp_path / "out" / "results"
-  rc, stdout, err = run_main(BAD_INPUTS[case](smoke_run, tmp_path) + ["--out", out], capsys)
+  argv, message = BAD_INPUTS[case](smoke_run, tmp_path)
+  rc, stdout, err = run_main(argv + ["--out", out], capsys)
   lines = err.strip().splitlines()
   assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), err
+  assert message in lines[0], err
   assert stdout == "" and not (tmp_path / "out").exists()
 
 

@@ -163,12 +163,13 @@ def test_resume_of_a_finished_run_does_nothing(smoke_run, capsys):
     (["--exp", "smoke", "--set", "ppo.learning_rate=fast"], "bad value for ppo.learning_rate"),
     (["--exp", "smoke", "--set", "ppo.learning_rate_schedule_min_lr=0.1"],
      "learning_rate_schedule_min_lr"),
-    (["--exp", "smoke", "--out", "/proc/forbidden/run"], "error"),
+    (["--exp", "smoke", "--out", "/proc/forbidden/run"],
+     "No such file or directory: /proc/forbidden"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, capsys):
   assert train.main(argv + ["--quiet"]) == 2
   err = capsys.readouterr().err.strip()
-  assert message in err and len(err.splitlines()) == 1, err
+  assert err.startswith("error: ") and message in err and len(err.splitlines()) == 1, err
 
 
 @pytest.mark.parametrize("text, value", [("false", False), ("True", True), ("False", False)])

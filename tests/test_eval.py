@@ -339,12 +339,16 @@ def test_unwritable_or_used_out_is_one_error_line(smoke_run, tmp_path, capsys):
 
 
 def test_missing_default_checkpoint_and_baseline(tmp_path, capsys, monkeypatch):
+  """Without the shipped checkpoint, --policy ppo is one line naming --checkpoint; without
+  detumble_jax/baseline.py (made unimportable here), --policy baseline one naming it."""
+  import detumble_jax  # pylint: disable=import-outside-toplevel
   monkeypatch.setattr(eval_lib, "DEFAULT_CHECKPOINT", tmp_path / "missing")
   rc, _, err = run_main(["--out", tmp_path / "o"], capsys)
   assert rc == 2 and err.count("\n") == 1 and "--checkpoint" in err
-  if not (ROOT / "detumble_jax" / "baseline.py").exists():
-    rc, _, err = run_main(["--policy", "baseline", "--out", tmp_path / "o"], capsys)
-    assert rc == 2 and err.count("\n") == 1 and "baseline.py" in err
+  monkeypatch.setitem(sys.modules, "detumble_jax.baseline", None)  # import: ModuleNotFoundError
+  monkeypatch.delattr(detumble_jax, "baseline", raising=False)
+  rc, _, err = run_main(["--policy", "baseline", "--out", tmp_path / "o"], capsys)
+  assert rc == 2 and err.count("\n") == 1 and "baseline.py" in err, err
   assert not (tmp_path / "o").exists()
 
 

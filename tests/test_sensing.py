@@ -161,8 +161,11 @@ def test_pwm_on_fraction_and_the_minimum_impulse_bit(xp):
   # 3 ms quanta do not divide 20 ms: 19 ms -> 18 ms, a full command 21 ms -> capped at 20
   np.testing.assert_allclose(np.asarray(actuation.pwm_on_fraction(xp.asarray([0.95, 1.0]), DT,
                                                                   0.003)), [0.9, 1.0], atol=1e-7)
-  # the least pulse: 10 N x 0.25 x 20 ms = 0.05 N s = f_max x t_min
-  assert 10.0 * 0.25 * DT == pytest.approx(10.0 * 0.005)
+  # the least pulse, from the least command that fires (half the minimum on-time, 0.125):
+  # 10 N x 0.25 x 20 ms = 0.05 N s = f_max x t_min, the minimum impulse bit
+  least = float(actuation.pwm_on_fraction(xp.asarray(0.125), DT, 0.005))
+  assert 10.0 * least * DT == pytest.approx(10.0 * 0.005)
+  assert float(actuation.pwm_on_fraction(xp.asarray(0.1249), DT, 0.005)) == 0.0
 
 
 def test_modulation_touches_only_the_thrusters(cfg):

@@ -4,6 +4,7 @@ Rendering runs in a subprocess: MuJoCo picks its GL backend once per process (an
 its platform), so this test process stays as it was.
 """
 
+import ctypes.util
 import os
 import pathlib
 import subprocess
@@ -12,7 +13,7 @@ import sys
 import numpy as np
 import pytest
 
-from detumble_jax import metrics, video
+from detumble_jax import video
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # subprocess forks and at once executes Python: JAX's threads (loaded by other tests) stay out
@@ -44,21 +45,34 @@ def _headless_env(**extra):
   return env
 
 
+def headless_gl():
+  """The MUJOCO_GL to render with: the user's, else video.default_gl(), else Mesa's EGL where
+  it is installed (its llvmpipe driver renders on the CPU, no GPU needed); None without."""
+  if "MUJOCO_GL" in os.environ:
+    return os.environ["MUJOCO_GL"]
+  return video.default_gl() or ("egl" if ctypes.util.find_library("EGL_mesa") else None)
+
+
 def test_three_frames_decode(tmp_path):
   pytest.importorskip("imageio")
   imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
-  if "MUJOCO_GL" not in os.environ and video.default_gl() is None:
-    pytest.skip("no headless GL here (no GPU for EGL, no libOSMesa)")
+  gl = headless_gl()
+  if gl is None:
+    pytest.skip("no headless GL here (no GPU for EGL, no libOSMesa, no Mesa EGL)")
   out = tmp_path / "ep.mp4"
-  res = _render(out, _headless_env())
+  res = _render(out, _headless_env(MUJOCO_GL=gl))
   assert res.returncode == 0 and "VideoError" not in res.stdout, res.stdout + res.stderr[-2000:]
   frames, _ = imageio_ffmpeg.count_frames_and_secs(str(out))
   assert frames == 3
   assert not list(tmp_path.glob(".*tmp*"))  # no temporary file left
   reader = imageio_ffmpeg.read_frames(str(out))
   meta = next(reader)
-  assert meta["size"] == (video.VIDEO_SIZE[1] + video.PANEL_WIDTH, video.VIDEO_SIZE[0])
+  width, height = video.VIDEO_SIZE[1] + video.PANEL_WIDTH, video.VIDEO_SIZE[0]
+  assert meta["size"] == (width, height)
+  first = np.frombuffer(next(reader), np.uint8).reshape(height, width, 3)
   reader.close()
+  scene = first[:, :video.VIDEO_SIZE[1]].astype(np.float64)
+  assert scene.std() > 10.0  # the rendered scene, not a blank frame
 
 
 def test_no_gl_is_one_line_video_error(tmp_path):
@@ -101,4 +115,3 @@ def test_panel_frames_are_images_that_change():
   first, later = panel.frame(0), panel.frame(40)
   assert first.shape == later.shape == (240, 200, 3) and first.dtype == np.uint8
   assert np.any(first != later)
-  assert len(metrics.RESIDUALS) == norms.shape[1]

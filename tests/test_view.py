@@ -35,13 +35,15 @@ def test_a_viewer_that_cannot_open_is_one_error_line(monkeypatch, capsys):
   assert "cannot open" in _one_error_line(capsys)
 
 
-@pytest.mark.parametrize("argv", [["--episodes", "0"], ["--policy", "nope"],
-                                  ["--checkpoint", "/no/such/run"]])
-def test_bad_input_is_one_error_line(argv, monkeypatch, capsys):
+@pytest.mark.parametrize("argv, message", [
+    (["--episodes", "0"], "--episodes must be >= 1, got 0"),
+    (["--policy", "nope"], "argument --policy: invalid choice: 'nope'"),
+    (["--checkpoint", "/no/such/run"], "checkpoint directory /no/such/run does not exist")])
+def test_bad_input_is_one_error_line(argv, message, monkeypatch, capsys):
   monkeypatch.setenv("DISPLAY", ":99")
   monkeypatch.setattr(view, "open_viewer", lambda m, d: pytest.fail("opened"))
   assert view.main(argv) == view.EXIT_BAD_INPUT
-  _one_error_line(capsys)
+  assert message in _one_error_line(capsys)
 
 
 class FakeViewer:

@@ -702,7 +702,7 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet, train_
 def main(argv=None) -> int:
   """Entry point: one clear error line and exit code 2 on bad input or a failed run."""
   set_gpu_xla_flags()
-  from detumble_jax import checkpoints, distributed, experiment, model, rundir  # pylint: disable=import-outside-toplevel
+  from detumble_jax import backend, checkpoints, distributed, experiment, model, rundir  # pylint: disable=import-outside-toplevel
   try:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     settings = distributed.settings(args.coordinator, args.num_processes, args.process_id)
@@ -717,8 +717,8 @@ def main(argv=None) -> int:
     print(f"{distributed.describe()}: nothing to train (process 0 found the run complete)")
     return 0
   except (UsageError, TrainingError, experiment.ConfigError, checkpoints.CheckpointError,
-          model.SceneError, rundir.RunDirError, distributed.DistributedError, FileExistsError,
-          PermissionError) as e:
+          model.SceneError, rundir.RunDirError, distributed.DistributedError,
+          backend.BackendError, FileExistsError, PermissionError) as e:
     return failed(f"error: {e}")
   except OSError as e:
     return failed(f"error: {e.strerror or e}: {getattr(e, 'filename', '')}")

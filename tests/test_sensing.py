@@ -149,6 +149,47 @@ def test_gyro_reads_rate_plus_bias_plus_white_noise(cfg):
   np.testing.assert_array_equal(meas.twist[0:3], 0.0)  # no navigation noise configured
 
 
+def test_flight_sensor_noise_has_its_configured_statistics():
+  """20000 draws of the flight sensors (tactical IMU) on one true state, the base turned:
+  the navigation filter's base velocity is R^T v plus white noise of 2e-3 m/s per axis; the
+  target estimate R^T (v_deb, w_deb) plus 5e-4 m/s and 1e-3 rad/s (world-frame noise,
+  isotropic, so the same in the base frame); each encoder reads q plus one count of noise,
+  rounded to a count: an error of mean 0 and variance sigma^2 + step^2 / 12 (step = sigma
+  here); the joint rates, a difference of two readings over 20 ms, sqrt(2) of that over dt,
+  as baseline.rate_sigmas models them."""
+  from detumble_jax import baseline  # pylint: disable=import-outside-toplevel
+  cfg, n = flight_config(), 20000
+  rng = np.random.default_rng(7)
+  rot = actuation.rotation_matrix(np.array([0.3, -0.5, 0.8]))
+  truth = dict(v_base=[0.01, -0.02, 0.005], w_base=[0.0, 0.0, 0.0], v_deb=[0.004, 0.0, -0.003],
+               w_deb=[0.02, -0.01, 0.03], q=np.linspace(-1.0, 1.0, 14), qdot=[0.0] * 14)
+  kin = Kinematics(*(np.tile(np.asarray(truth[k], np.float64), (n, 1)) for k in (
+      "v_base", "w_base", "v_deb", "w_deb", "q", "qdot")), np.tile(rot, (n, 1, 1)))
+  unit = lambda k: rng.standard_normal((n, k))
+  meas, state = sensing.first_measurement(kin, unit(sensing.N_EPISODE_NORMALS),
+                                          unit(sensing.N_STEP_NORMALS), unit(6), cfg)
+  later, _ = sensing.measure(kin, state, unit(sensing.N_STEP_NORMALS), unit(6), cfg)
+  s, step = cfg.sensing, sensing.encoder_step(cfg.sensing.encoder_counts)
+  assert s.encoder_noise == pytest.approx(step)
+  q_sigma = math.sqrt(s.encoder_noise ** 2 + step ** 2 / 12.0)
+  cases = {  # name: (measured (n, k), true value (k,), 1-sigma per axis)
+      "base velocity": (meas.twist[:, 0:3], rot.T @ truth["v_base"], s.base_velocity_sigma),
+      "target velocity": (meas.target[:, 0:3], rot.T @ truth["v_deb"], cfg.noise.v_deb),
+      "target rate": (meas.target[:, 3:6], rot.T @ truth["w_deb"], cfg.noise.w_deb),
+      "encoders": (meas.q, truth["q"], q_sigma),
+      "joint rates": (later.qdot, np.zeros(14), math.sqrt(2.0) * q_sigma / DT),
+  }
+  np.testing.assert_allclose(baseline.rate_sigmas(cfg)[6:], math.sqrt(2.0) * q_sigma / DT,
+                             rtol=1e-12)
+  # a sample std of n draws is off by 1 / sqrt(2 n) = 0.5 % at 1 sigma, a mean by
+  # sigma / sqrt(n): 4 of each
+  for name, (got, want, sigma) in cases.items():
+    np.testing.assert_allclose(got.mean(0), want, atol=4 * sigma / math.sqrt(n), err_msg=name)
+    np.testing.assert_allclose(got.std(0) / sigma, 1.0, atol=4 / math.sqrt(2 * n), err_msg=name)
+  # the encoders read whole counts
+  np.testing.assert_allclose(meas.q / step, np.round(meas.q / step), atol=1e-6)
+
+
 # --- actuators -----------------------------------------------------------------------------
 @pytest.mark.parametrize("xp", [np, jp], ids=["numpy", "jax"])
 def test_pwm_on_fraction_and_the_minimum_impulse_bit(xp):

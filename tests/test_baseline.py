@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from detumble_jax import baseline, momentum, observe
+from detumble_jax import actuation, baseline, momentum, observe
 from detumble_jax.env import RESIDUALS
 
 N_EPISODES = 4  # per policy; the baseline and the zero policy share one batch of 8
@@ -213,6 +213,72 @@ def test_filter_follows_the_commanded_impulse(env, flight_cfg, params):
     state = state._replace(momentum=m, covariance=c)
   assert h[0] == pytest.approx(100 * 10.0 * 0.25 * 0.02)  # 5 N s
   np.testing.assert_allclose(state.momentum, h, atol=0.2)  # vs 0.7 N s of one measurement
+
+
+def rotation(w, t):
+  """exp([w]x t): the turn by |w| t rad about w (Rodrigues)."""
+  k = momentum.skew(w / np.linalg.norm(w))
+  angle = np.linalg.norm(w) * t
+  return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * k @ k
+
+
+def test_filter_tracks_the_momentum_in_a_turning_base_frame(flight_cfg, params):
+  """The base turning at a constant 0.058 rad/s, no wrench: the system's momentum is fixed in
+  the world and turns the other way in the base frame. Told the gyro's rate, the filter's
+  transition turns its estimate with it and ends (8 s, 20 runs) unbiased within 4 standard
+  errors and spread within its claimed covariance (measured 0.6-0.9 of it); the same filter
+  told the base is still lags by the rate times its 5 s memory: its angular momentum by up to
+  76 claimed sigmas here."""
+  fp = baseline.filter_params(flight_cfg, params)
+  sig = baseline.rate_sigmas(flight_cfg)
+  rates_of = np.linalg.lstsq(params.momentum_map, np.eye(6), rcond=None)[0]
+  w = np.array([0.03, -0.03, 0.04])  # rad/s, base frame
+  h0 = np.array([2.0, -1.0, 0.5, 1.0, 0.5, -0.8])  # N s, N m s at the start
+  runs, steps = 20, 400
+  for told, rate in (("the rate", w), ("no rate", np.zeros(3))):
+    rng = np.random.default_rng(0)
+    errors = []
+    for _ in range(runs):
+      state = baseline.filter_init(fp, flight_cfg)
+      for k in range(1, steps + 1):
+        rt = rotation(w, k * fp.dt).T  # world -> base frame at step k
+        h = np.concatenate([rt @ h0[:3], rt @ h0[3:]])
+        z = params.momentum_map @ (rates_of @ h + sig * rng.standard_normal(20))
+        m, c = baseline.filter_update(state, z, rate, params, fp)
+        state = state._replace(momentum=m, covariance=c)
+      errors.append(state.momentum - h)
+    errors, claimed = np.asarray(errors), np.sqrt(np.diag(state.covariance))
+    bias = np.abs(errors.mean(0))
+    if told == "the rate":
+      assert np.all(bias < 4 * claimed / np.sqrt(runs)), bias / claimed
+      assert np.all(errors.std(0) < 1.5 * claimed), errors.std(0) / claimed  # 16 % at 1 sigma
+    else:
+      assert np.max(bias / claimed) > 20, bias / claimed
+
+
+def test_actuator_noise_is_the_covariance_of_the_drawn_actuator_errors(flight_cfg, params):
+  """The filter's process noise for one step of a unit wrench, against 20000 episodes' drawn
+  thrust magnitude errors (2 %) and force and torque misalignments (0.5 deg): the impulse
+  errors of actuation.delivered_wrench, as [dP; dL_c] about the combined CoM, have the
+  covariance actuator_noise gives, within 4 standard errors of a sample covariance
+  (measured: within 2.4 of them)."""
+  fp = baseline.filter_params(flight_cfg, params)
+  applied = np.array([0.5, -0.25, 1.0, 0.2, -0.6, 0.4])
+  n = 20000
+  rng = np.random.default_rng(3)
+  draws = actuation.actuator_draw(rng.standard_normal((n, actuation.N_EPISODE_NORMALS)),
+                                  flight_cfg)
+  exact = actuation.actuator_draw(np.zeros(actuation.N_EPISODE_NORMALS), flight_cfg)
+  impulse_error = (actuation.delivered_wrench(np.tile(applied, (n, 1)), draws, flight_cfg)
+                   - actuation.delivered_wrench(applied, exact, flight_cfg)) * fp.dt
+  d_p = impulse_error[:, :3]
+  d_l = np.cross(-np.asarray(params.r_c), d_p) + impulse_error[:, 3:]
+  sample = np.cov(np.concatenate([d_p, d_l], axis=1).T)
+  model = baseline.actuator_noise(applied, params, fp)
+  # the standard error of a sample covariance of Gaussian errors
+  stderr = np.sqrt((np.outer(np.diag(model), np.diag(model)) + model ** 2) / n)
+  assert np.all(np.abs(sample - model) <= 4 * stderr), (sample - model) / stderr
+  assert np.all(np.diag(model) > 0)  # every axis of the impulse is uncertain here
 
 
 def test_pulse_floor_and_filter_inversion():

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from detumble_jax import default_config, eval as eval_lib, robustness
+from detumble_jax import default_config, episodes, eval as eval_lib, observe, robustness
 
 
 def test_conditions_change_the_config_as_named():
@@ -29,6 +29,69 @@ def test_conditions_change_the_target_as_named():
   np.testing.assert_allclose(heavy.inertia, 2 * nominal)
   off = robustness.adjust_draw("com_5cm", draw, np.random.default_rng(0), nominal)
   assert np.linalg.norm(off.com) == pytest.approx(robustness.COM_OFFSET)
+
+
+STEPS = 10  # policy steps, 0.2 s
+COMMAND = np.array([1.0, 0.5, -0.5, 0.0, 0.0, 0.0])  # unit thrust, no wheel torque
+
+
+def condition_episode(name):
+  """Episode 0 of the protocol (seed 0) under the condition, on the engine, with a constant
+  thrust command and the arms holding: (its records, the env config it ran)."""
+  c = robustness.condition(name)
+  cfg = c.env(default_config())
+  action = np.concatenate([np.zeros(14), COMMAND])
+  with episodes.Engine(cfg) as engine:
+    draw, noise, flight = episodes.episode_inputs(engine.rp, 0, 0, STEPS, condition=c)
+    return episodes.one(engine, draw, noise, lambda obs: action, flight=flight), cfg
+
+
+def thrust_impulse(cfg):
+  """Sum over the steps of the filtered thrust (N s, base frame): F_k = (1 - (1 - kappa)^k)
+  f_max e cmd after k steps of a constant command, each held for one policy step."""
+  k = np.arange(1, STEPS + 1)[:, None]
+  ramp = 1.0 - (1.0 - cfg.action.kappa) ** k
+  eff = np.asarray(cfg.platform.wrench_efficiency[:3])
+  dt = cfg.timing.physics_dt * cfg.timing.substeps
+  return np.sum(ramp * cfg.platform.f_max * eff * COMMAND[:3], axis=0) * dt
+
+
+def test_each_condition_changes_the_physics_as_named():
+  """Each condition's episode against the nominal one on the same draw, by the physics:
+  the initial speeds and C MuJoCo's momenta scale with the rate bounds and the target mass,
+  the system's momentum changes by the thrust impulse that the wrench filter and the x
+  thruster's efficiency give (measured within 2.6e-4 of it: the base turns a little in
+  0.2 s, and the impulse is summed in the base frame), the target estimate's noise scales,
+  and a target with its CoM 5 cm off starts with its CoM at v0 and takes the same impulse."""
+  nominal, cfg = condition_episode("nominal")
+  eps = {name: condition_episode(name) for name in robustness.CONDITIONS if name != "nominal"}
+  for name, k in (("rates_x2", 2.0), ("rates_x3", 3.0)):
+    ep, _ = eps[name]
+    np.testing.assert_allclose(ep["v0"], k * nominal["v0"], rtol=1e-12)
+    np.testing.assert_allclose(ep["w0"], k * nominal["w0"], rtol=1e-12)
+    np.testing.assert_allclose(ep["p0"], k * nominal["p0"], rtol=1e-9)  # p0 = m v0
+    np.testing.assert_allclose(ep["L0"], k * nominal["L0"], rtol=1e-9)  # linear in the rates
+  for name, mass in (("mass_15kg", 15.0), ("mass_60kg", 60.0)):
+    ep, _ = eps[name]
+    np.testing.assert_allclose(ep["p0"], mass * ep["v0"], rtol=1e-9)  # the base at rest
+    assert ep["mass_total"] == pytest.approx(nominal["mass_total"] - nominal["target_mass"] + mass)
+  for name, ep_cfg in [("nominal", cfg)] + [(n, eps[n][1]) for n in ("kappa_half",
+                                                                      "thruster_x_50pct")]:
+    ep = nominal if name == "nominal" else eps[name][0]
+    np.testing.assert_allclose(ep["p_final"] - ep["p0"], thrust_impulse(ep_cfg),
+                               atol=2e-3 * np.abs(thrust_impulse(ep_cfg)).max(), err_msg=name)
+  assert eps["kappa_half"][1].action.kappa == pytest.approx(0.1)
+  # the target estimate, obs[0:6] decoded, minus the truth (the base frame is the world's at
+  # t = 0): the same normals times 3
+  noisy = lambda ep, c: observe.decode_rates(ep["obs"][0], c)[0:6] - np.concatenate(
+      [ep["v_deb"][0], ep["w_deb"][0]])
+  np.testing.assert_allclose(noisy(*eps["noise_x3"]), 3.0 * noisy(nominal, cfg), rtol=1e-9)
+  ep, _ = eps["com_5cm"]
+  assert np.linalg.norm(ep["target_com"]) == pytest.approx(robustness.COM_OFFSET)
+  np.testing.assert_allclose(ep["v_deb"][0], ep["v0"], atol=1e-12)  # the CoM moves with v0
+  np.testing.assert_allclose(ep["w_deb"][0], ep["w0"], atol=1e-12)
+  impulse = thrust_impulse(cfg)
+  np.testing.assert_allclose(ep["p_final"] - ep["p0"], impulse, atol=2e-3 * np.abs(impulse).max())
 
 
 def test_suite_runs_end_to_end(tmp_path):

@@ -101,8 +101,9 @@ def test_zero_wrench_conserves_linear_momentum(env, step):
   for _ in range(25):  # 0.5 s with random arm motion, no wrench
     a = np.concatenate([rng.uniform(-1, 1, 14), np.zeros(6)]).astype(np.float32)
     s = step(s, a)
-  # float32 physics: the internal weld/servo forces cancel to float32 round-off
-  np.testing.assert_allclose(linear_momentum(env, s), p0, atol=2e-4 * np.abs(p0).max())
+  # float32 physics: the internal weld/servo forces cancel to float32 round-off, measured
+  # 1.0e-5 of |p0| here (CPU, jax 0.9.2)
+  np.testing.assert_allclose(linear_momentum(env, s), p0, atol=5e-5 * np.abs(p0).max())
 
 
 def test_wrench_changes_momentum_by_the_filtered_clipped_impulse(env, step):
@@ -125,9 +126,10 @@ def test_wrench_changes_momentum_by_the_filtered_clipped_impulse(env, step):
   np.testing.assert_allclose(np.asarray(s.info["unit_wrench"][:3]), expected_unit[-1], rtol=1e-5)
   for k in range(10):
     force_body = cfg.platform.f_max * expected_unit[k]
-    # the force acts in the base frame, which turns by < 1e-4 rad within a step here
+    # the force acts in the base frame, which turns by < 1e-4 rad within a step here; the
+    # mean of the step's end rotations leaves 2.1e-6 of the impulse (measured, float32)
     impulse = 0.5 * (rot[k] + rot[k + 1]) @ force_body * dt
-    np.testing.assert_allclose(p[k + 1] - p[k], impulse, atol=1e-4 * np.abs(impulse).max())
+    np.testing.assert_allclose(p[k + 1] - p[k], impulse, atol=1e-5 * np.abs(impulse).max())
 
 
 def test_wrench_is_clipped_to_f_max_and_tau_max(env, step):

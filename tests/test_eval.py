@@ -248,10 +248,11 @@ def test_nominal_zero_policy_without_checkpoint(tmp_path, capsys, monkeypatch):
   res = json.loads((tmp_path / "zero" / "eval.json").read_text())
   assert res["checkpoint"] is None and res["config_source"] == "experiments/paper.py"
   assert res["impulse"]["thrust_Ns"]["mean"] == 0.0
-  # no wrench, so the coupled system ends with the momentum it started with
+  # no wrench, so the coupled system ends with the momentum it started with: measured 5.5e-7
+  # (linear) and 4.0e-6 (angular) off after 5 steps, while the soft welds catch the target
   for k in ("linear_kgm_s", "angular_kgm2_s"):
     assert res["final_momentum"][k]["mean"] == pytest.approx(res["initial_momentum"][k]["mean"],
-                                                             rel=1e-3)
+                                                             rel=2e-5)
   assert "system momentum, start -> end" in out
   ep = np.load(tmp_path / "zero" / "episodes.npz")
   assert np.all(ep["target_mass"] == 30.0)

@@ -190,7 +190,8 @@ def test_randomized_target_conserves_momentum(rp):
   np.testing.assert_allclose(ep["p0"], draw.mass * draw.v0, rtol=1e-9)
   np.testing.assert_allclose(ep["v_deb"][0], draw.v0, atol=1e-12)
   np.testing.assert_allclose(ep["w_deb"][0], draw.w0, atol=1e-12)
-  # implicitfast's O(dt) error while the soft welds catch the target, as in test_scene
+  # implicitfast's O(dt) error while the soft welds catch the target, as in test_scene:
+  # measured 1.0e-5 of |p0| and 2.0e-5 of |L0|
   np.testing.assert_allclose(ep["p_final"], ep["p0"], atol=1e-4 * np.linalg.norm(ep["p0"]))
   np.testing.assert_allclose(ep["L_final"], ep["L0"], atol=1e-4 * np.linalg.norm(ep["L0"]))
 
@@ -203,10 +204,12 @@ def test_zero_policy_shares_momentum(rp_paper):
   ep = replay.run_episode(rp, draw, ZeroPolicy(), np.random.default_rng(6).normal(size=(steps + 1, 6)))
   total = float(rp.model.body_subtreemass[0]) - rp.cfg.platform.target_mass + draw.mass
   assert ep["mass_total"] == pytest.approx(total)
+  # measured: the CoM velocity within 1.9e-6 of m_deb |v0| / M (the welds' catch, as above);
+  # the two bodies' rates within 1.5e-4 of |w_base| (the grasp's internal motion at 15 s)
   np.testing.assert_allclose(ep["v_com_final"], draw.mass * draw.v0 / total,
-                             rtol=0, atol=1e-4 * np.linalg.norm(draw.v0) * draw.mass / total)
+                             rtol=0, atol=1e-5 * np.linalg.norm(draw.v0) * draw.mass / total)
   np.testing.assert_allclose(ep["w_deb"][-1], ep["w_base"][-1],
-                             atol=1e-2 * np.linalg.norm(ep["w_base"][-1]))
+                             atol=1e-3 * np.linalg.norm(ep["w_base"][-1]))
   assert np.all(ep["wrench"] == 0.0) and not ep["unstable"].any()
 
 

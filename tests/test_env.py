@@ -225,7 +225,8 @@ def test_collisions_are_counted(env, step):
   aside = step(s.replace(pipeline_state=s.pipeline_state.replace(qpos=deep)), jp.zeros(20))
   assert float(aside.metrics["collisions"]) == model_lib.colliding_pairs_cpu(
       *cpu_data(env, aside)) == 3
-  assert float(aside.metrics["reward/collision"]) == pytest.approx(3 * env.config.reward.w_collision)
+  assert float(aside.metrics["reward/collision"]) == pytest.approx(
+      3 * env.config.reward.w_collision)
   s2 = step(s.replace(pipeline_state=s.pipeline_state.replace(qpos=inside)), jp.zeros(20))
   # 6 capsule-box pairs are within bounding-sphere reach here: k = 8 keeps them, k = 1 not
   m, idx = env.mj_model, env.index

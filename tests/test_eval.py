@@ -297,7 +297,8 @@ def _bad_json(run):
 
 BAD_INPUTS = {  # (run dir, tmp dir) -> (arguments before --out, what the error line says)
     "missing checkpoint": lambda run, tmp: (
-        ["--checkpoint", tmp / "nowhere"], f"checkpoint directory {tmp / 'nowhere'} does not exist"),
+        ["--checkpoint", tmp / "nowhere"],
+        f"checkpoint directory {tmp / 'nowhere'} does not exist"),
     "corrupt checkpoint": lambda run, tmp: (
         ["--checkpoint", _corrupt(_copy_run(run, tmp / "c"))], "unreadable"),
     "scene mismatch": lambda run, tmp: (

@@ -158,6 +158,12 @@ def flight_cfg():
       config_lib.default_config(), "tactical"))
 
 
+def filter_block(fp, cfg, n):
+  """n episodes' filter states before their first observation (a leading episode axis)."""
+  from detumble_jax import rows  # pylint: disable=import-outside-toplevel
+  return rows.stack([baseline.filter_init(fp, cfg)] * n)
+
+
 def test_filter_converges_on_a_constant_rate(env, flight_cfg, params):
   """Constant true rates seen through the flight sensors' white noise: the momentum estimate
   converges to A x, with the mean and spread that its gains predict, within its own claimed
@@ -169,15 +175,12 @@ def test_filter_converges_on_a_constant_rate(env, flight_cfg, params):
   h = params.momentum_map @ x
   runs, steps = 100, 400  # 8 s, past the filter's 5 s memory
   rng = np.random.default_rng(0)
-  errors = []
-  for _ in range(runs):
-    state = baseline.filter_init(fp, flight_cfg)
-    for _ in range(steps):
-      z = params.momentum_map @ (x + sig * rng.standard_normal(20))
-      m, c = baseline.filter_update(state, z, np.zeros(3), params, fp)
-      state = state._replace(momentum=m, covariance=c)
-    errors.append(state.momentum - h)
-  errors = np.asarray(errors)
+  state = filter_block(fp, flight_cfg, runs)  # the runs as one block of episodes
+  for _ in range(steps):
+    z = (x + sig * rng.standard_normal((runs, 20))) @ params.momentum_map.T
+    m, c = baseline.filter_update(state, z, np.zeros(3), params, fp)
+    state = state._replace(momentum=m, covariance=c)
+  errors = state.momentum - h
   # the true error under the same (data-independent) gains: mean (I - K) m, covariance
   # (I - K) E (I - K)^T + K R K^T, from the prior's mean 0, i.e. an error of -h
   r, cov, mean, spread = fp.meas_cov, fp.prior_cov, -h, np.zeros((6, 6))
@@ -187,12 +190,13 @@ def test_filter_converges_on_a_constant_rate(env, flight_cfg, params):
     keep = np.eye(6) - gain
     cov = keep @ predicted @ keep.T + gain @ r @ gain.T
     mean, spread = keep @ mean, keep @ spread @ keep.T + gain @ r @ gain.T
-  np.testing.assert_allclose(cov, state.covariance, rtol=1e-9, atol=1e-15)
+  np.testing.assert_allclose(state.covariance, np.broadcast_to(cov, (runs, 6, 6)), rtol=1e-9,
+                             atol=1e-15)
   true_std = np.sqrt(np.diag(spread))
   # a sample std of 100 runs is off by 7 % (1 / sqrt(2 x 100)) at 1 sigma: 4 of them
   np.testing.assert_allclose(errors.std(0) / true_std, 1.0, atol=0.28)
   assert np.all(np.abs(errors.mean(0) - mean) < 4 * true_std / np.sqrt(runs))
-  claimed = np.sqrt(np.diag(state.covariance))
+  claimed = np.sqrt(np.diag(state.covariance[0]))
   assert np.all(true_std <= claimed) and np.all(claimed < 0.1 * np.sqrt(np.diag(r)))
 
 
@@ -226,7 +230,7 @@ def test_filter_tracks_the_momentum_in_a_turning_base_frame(flight_cfg, params):
   """The base turning at a constant 0.058 rad/s, no wrench: the system's momentum is fixed in
   the world and turns the other way in the base frame. Told the gyro's rate, the filter's
   transition turns its estimate with it and ends (8 s, 20 runs) unbiased within 4 standard
-  errors and spread within its claimed covariance (measured 0.6-0.9 of it); the same filter
+  errors and spread within its claimed covariance (measured 0.5-1.0 of it); the same filter
   told the base is still lags by the rate times its 5 s memory: its angular momentum by up to
   76 claimed sigmas here."""
   fp = baseline.filter_params(flight_cfg, params)
@@ -237,17 +241,14 @@ def test_filter_tracks_the_momentum_in_a_turning_base_frame(flight_cfg, params):
   runs, steps = 20, 400
   for told, rate in (("the rate", w), ("no rate", np.zeros(3))):
     rng = np.random.default_rng(0)
-    errors = []
-    for _ in range(runs):
-      state = baseline.filter_init(fp, flight_cfg)
-      for k in range(1, steps + 1):
-        rt = rotation(w, k * fp.dt).T  # world -> base frame at step k
-        h = np.concatenate([rt @ h0[:3], rt @ h0[3:]])
-        z = params.momentum_map @ (rates_of @ h + sig * rng.standard_normal(20))
-        m, c = baseline.filter_update(state, z, rate, params, fp)
-        state = state._replace(momentum=m, covariance=c)
-      errors.append(state.momentum - h)
-    errors, claimed = np.asarray(errors), np.sqrt(np.diag(state.covariance))
+    state = filter_block(fp, flight_cfg, runs)
+    for k in range(1, steps + 1):
+      rt = rotation(w, k * fp.dt).T  # world -> base frame at step k
+      h = np.concatenate([rt @ h0[:3], rt @ h0[3:]])
+      z = (rates_of @ h + sig * rng.standard_normal((runs, 20))) @ params.momentum_map.T
+      m, c = baseline.filter_update(state, z, rate, params, fp)
+      state = state._replace(momentum=m, covariance=c)
+    errors, claimed = state.momentum - h, np.sqrt(np.diag(state.covariance[0]))
     bias = np.abs(errors.mean(0))
     if told == "the rate":
       assert np.all(bias < 4 * claimed / np.sqrt(runs)), bias / claimed

@@ -12,11 +12,15 @@ import threading
 from typing import NamedTuple, Optional
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# One BLAS thread, set before numpy loads, as detumble_jax.eval sets it for its own process:
-# the episode engine's physics threads use the cores, and OpenBLAS threads spin-waiting
-# beside them made test_shipped's 16 episodes take 40 s instead of 5.5 s on 2 cores.
+# One BLAS thread, as detumble_jax.eval sets it for its own process: the episode engine's
+# physics threads use the cores, and OpenBLAS threads spin-waiting beside them made the
+# policy's float32 products 18 ms a step (test_shipped's 16 episodes: 20 s of CPU, not 3). A
+# pytest plugin (jaxtyping's) has loaded numpy before this file, so the limit is set on the
+# loaded library; the variables are for the processes that the tests start.
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
   os.environ.setdefault(_var, "1")
+import threadpoolctl  # pylint: disable=wrong-import-position
+_BLAS_LIMIT = threadpoolctl.threadpool_limits(1, user_api="blas")
 # The suite is compile-bound (tiny batches, MJX programs): XLA:CPU's backend optimisations
 # cost a third of each compile and buy little at these sizes.
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()

@@ -100,8 +100,9 @@ def test_zero_wrench_conserves_linear_momentum(env, step):
   for _ in range(25):  # 0.5 s with random arm motion, no wrench
     a = np.concatenate([rng.uniform(-1, 1, 14), np.zeros(6)]).astype(np.float32)
     s = step(s, a)
-  # float32 physics: the internal weld/servo forces cancel to float32 round-off
-  np.testing.assert_allclose(linear_momentum(env, s), p0, atol=2e-4 * np.abs(p0).max())
+  # float32 physics: the internal weld/servo forces cancel to float32 round-off, measured
+  # 1.0e-5 of |p0| here (CPU, jax 0.9.2)
+  np.testing.assert_allclose(linear_momentum(env, s), p0, atol=5e-5 * np.abs(p0).max())
 
 
 def test_wrench_changes_momentum_by_the_filtered_clipped_impulse(env, step):
@@ -124,9 +125,10 @@ def test_wrench_changes_momentum_by_the_filtered_clipped_impulse(env, step):
   np.testing.assert_allclose(np.asarray(s.info["unit_wrench"][:3]), expected_unit[-1], rtol=1e-5)
   for k in range(10):
     force_body = cfg.platform.f_max * expected_unit[k]
-    # the force acts in the base frame, which turns by < 1e-4 rad within a step here
+    # the force acts in the base frame, which turns by < 1e-4 rad within a step here; the
+    # mean of the step's end rotations leaves 2.1e-6 of the impulse (measured, float32)
     impulse = 0.5 * (rot[k] + rot[k + 1]) @ force_body * dt
-    np.testing.assert_allclose(p[k + 1] - p[k], impulse, atol=1e-4 * np.abs(impulse).max())
+    np.testing.assert_allclose(p[k + 1] - p[k], impulse, atol=1e-5 * np.abs(impulse).max())
 
 
 def test_wrench_is_clipped_to_f_max_and_tau_max(env, step):
@@ -141,17 +143,29 @@ def test_wrench_is_clipped_to_f_max_and_tau_max(env, step):
   assert np.all(np.abs(applied) <= limits * (1 + 1e-6))
 
 
-def test_joint_torques_never_exceed_limits(env, step):
-  s = start(env, [0.01, -0.01, 0.01], [-0.05, 0.05, 0.05])
-  limits = np.array([39.0] * 4 + [9.0] * 3 + [39.0] * 4 + [9.0] * 3)
-  rng = np.random.default_rng(1)
-  peak = np.zeros(14)
-  for _ in range(60):
-    a = np.concatenate([np.sign(rng.uniform(-1, 1, 14)), rng.uniform(-1, 1, 6)]).astype(np.float32)
-    s = step(s, a)
-    peak = np.maximum(peak, np.abs(np.asarray(s.pipeline_state.actuator_force[:14])))
-  assert np.all(peak <= limits + 1e-4), peak
-  assert peak.max() > 1.0  # the bang-bang deltas really load the servos
+# The Gen3's torque limits (N m), J1-J4 and J5-J7 of each arm, and its servos' damping
+# (N m s/rad, tools/build_scene.py): kv 30 asks 39 N m at 1.3 rad/s, kv 7.5 asks 9 N m at 1.2.
+TORQUE_LIMITS = np.tile([39.0] * 4 + [9.0] * 3, 2)
+SATURATING_RATE = 8.0  # rad/s on every arm joint, below termination.max_joint_speed (10)
+
+
+def test_joint_torques_saturate_at_their_limits(env, step):
+  """Every arm joint turning at 8 rad/s against its servo, the targets a step ahead: the
+  servos ask for 1.9-4.7 times their limits at the step's last substep (J1-J4; C MuJoCo,
+  the same state), and read exactly the limit; no servo reads more than its limit, and the
+  torque term charges the torques as clipped."""
+  s = start(env, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+  data = s.pipeline_state
+  arm = env.index.arm_qvel
+  s = s.replace(pipeline_state=data.replace(qvel=data.qvel.at[arm].set(SATURATING_RATE)))
+  s2 = step(s, np.concatenate([np.ones(14), np.zeros(6)]).astype(np.float32))
+  tau = np.abs(np.asarray(s2.pipeline_state.actuator_force[:14], np.float64))
+  shoulders = np.tile(np.arange(7) < 4, 2)  # J1-J4, asked 1.9-4.7 times 39 N m
+  np.testing.assert_allclose(tau[shoulders], TORQUE_LIMITS[shoulders], rtol=1e-6)
+  assert np.all(tau <= TORQUE_LIMITS * (1 + 1e-6)), tau
+  assert np.sum(np.isclose(tau, TORQUE_LIMITS, rtol=1e-6)) >= 12, tau  # 13 of 14 in C MuJoCo
+  np.testing.assert_allclose(float(s2.metrics["reward/torque"]),
+                             env.config.reward.w_torque * np.sum(tau ** 2), rtol=1e-5)
 
 
 def test_joint_targets_are_q_plus_scaled_delta(env, step):
@@ -194,15 +208,25 @@ def test_implausibly_fast_state_terminates(env, step):
 
 
 def test_collisions_are_counted(env, step):
-  """Pushing the target into the base face makes the counted pair penetrate."""
+  """n_C, the pairs in penetration, as C MuJoCo counts them on the same state: none at the
+  keyframe; three with the target pushed 10 cm into the base face and 10 cm to the side,
+  into the left arm's shoulder and first half-arm (C MuJoCo from that state: those three 6 to
+  10 cm deep through the step's four substeps, every other pair clear)."""
   s = start(env, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
-  assert float(step(s, jp.zeros(20)).metrics["collisions"]) == 0.0
+  rest = step(s, jp.zeros(20))
+  assert float(rest.metrics["collisions"]) == 0.0
+  assert model_lib.colliding_pairs_cpu(*cpu_data(env, rest)) == 0
   qpos = s.pipeline_state.qpos
-  tx = env.index.target_qpos[0]
+  tx, ty = env.index.target_qpos[0], env.index.target_qpos[1]
   base_face, target_half = 0.5, 0.2  # m: the base is a 1 m cube, the target a 0.4 m cube
   inside = qpos.at[tx].set(base_face + target_half - 0.02)  # 2 cm into the base
+  deep = qpos.at[tx].set(base_face + target_half - 0.1).at[ty].set(0.1)
+  aside = step(s.replace(pipeline_state=s.pipeline_state.replace(qpos=deep)), jp.zeros(20))
+  assert float(aside.metrics["collisions"]) == model_lib.colliding_pairs_cpu(
+      *cpu_data(env, aside)) == 3
+  assert float(aside.metrics["reward/collision"]) == pytest.approx(
+      3 * env.config.reward.w_collision)
   s2 = step(s.replace(pipeline_state=s.pipeline_state.replace(qpos=inside)), jp.zeros(20))
-  assert float(s2.metrics["collisions"]) >= 1.0
   # 6 capsule-box pairs are within bounding-sphere reach here: k = 8 keeps them, k = 1 not
   m, idx = env.mj_model, env.index
   gaps = model_lib.sphere_gaps(np.asarray(s2.pipeline_state.geom_xpos), idx.pair_geoms, m.geom_rbound)
@@ -210,5 +234,3 @@ def test_collisions_are_counted(env, step):
   overflow = lambda k: model_lib.broadphase_overflow(gaps, groups, k)
   assert float(s2.metrics["broadphase_overflow"]) == overflow(env.config.solver.max_geom_pairs)
   assert overflow(config_lib.BROADPHASE_PAIRS) == 0 and overflow(1) > 0
-  assert float(s2.metrics["reward/collision"]) == pytest.approx(
-      env.config.reward.w_collision * float(s2.metrics["collisions"]))

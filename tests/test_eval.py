@@ -248,10 +248,11 @@ def test_nominal_zero_policy_without_checkpoint(tmp_path, capsys, monkeypatch):
   res = json.loads((tmp_path / "zero" / "eval.json").read_text())
   assert res["checkpoint"] is None and res["config_source"] == "experiments/paper.py"
   assert res["impulse"]["thrust_Ns"]["mean"] == 0.0
-  # no wrench, so the coupled system ends with the momentum it started with
+  # no wrench, so the coupled system ends with the momentum it started with: measured 5.5e-7
+  # (linear) and 4.0e-6 (angular) off after 5 steps, while the soft welds catch the target
   for k in ("linear_kgm_s", "angular_kgm2_s"):
     assert res["final_momentum"][k]["mean"] == pytest.approx(res["initial_momentum"][k]["mean"],
-                                                             rel=1e-3)
+                                                             rel=2e-5)
   assert "system momentum, start -> end" in out
   ep = np.load(tmp_path / "zero" / "episodes.npz")
   assert np.all(ep["target_mass"] == 30.0)
@@ -294,23 +295,34 @@ def _bad_json(run):
   return run
 
 
-BAD_INPUTS = {  # (run dir, tmp dir) -> arguments before --out
-    "missing checkpoint": lambda run, tmp: ["--checkpoint", tmp / "nowhere"],
-    "corrupt checkpoint": lambda run, tmp: ["--checkpoint", _corrupt(_copy_run(run, tmp / "c"))],
-    "scene mismatch": lambda run, tmp: ["--checkpoint", _mismatched(_copy_run(run, tmp / "m"))],
-    "config not json": lambda run, tmp: ["--checkpoint", _bad_json(_copy_run(run, tmp / "j"))],
-    "zero episodes": lambda run, tmp: ["--checkpoint", run, "--episodes", 0],
-    "negative seed": lambda run, tmp: ["--checkpoint", run, "--seed", -1],
-    "unknown flag": lambda run, tmp: ["--checkpoint", run, "--episodez", 3],
+BAD_INPUTS = {  # (run dir, tmp dir) -> (arguments before --out, what the error line says)
+    "missing checkpoint": lambda run, tmp: (
+        ["--checkpoint", tmp / "nowhere"],
+        f"checkpoint directory {tmp / 'nowhere'} does not exist"),
+    "corrupt checkpoint": lambda run, tmp: (
+        ["--checkpoint", _corrupt(_copy_run(run, tmp / "c"))], "unreadable"),
+    "scene mismatch": lambda run, tmp: (
+        ["--checkpoint", _mismatched(_copy_run(run, tmp / "m"))],
+        "timestep is 0.005, config says 0.002"),
+    "config not json": lambda run, tmp: (
+        ["--checkpoint", _bad_json(_copy_run(run, tmp / "j"))], "config.json is not valid JSON"),
+    "zero episodes": lambda run, tmp: (
+        ["--checkpoint", run, "--episodes", 0], "--episodes must be >= 1, got 0"),
+    "negative seed": lambda run, tmp: (["--checkpoint", run, "--seed", -1],
+                                       "--seed must be >= 0, got -1"),
+    "unknown flag": lambda run, tmp: (["--checkpoint", run, "--episodez", 3],
+                                      "unrecognized arguments: --episodez 3"),
 }
 
 
 @pytest.mark.parametrize("case", sorted(BAD_INPUTS))
 def test_bad_input_is_one_error_line(case, smoke_run, tmp_path, capsys):
   out = tmp_path / "out" / "results"
-  rc, stdout, err = run_main(BAD_INPUTS[case](smoke_run, tmp_path) + ["--out", out], capsys)
+  argv, message = BAD_INPUTS[case](smoke_run, tmp_path)
+  rc, stdout, err = run_main(argv + ["--out", out], capsys)
   lines = err.strip().splitlines()
   assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: "), err
+  assert message in lines[0], err
   assert stdout == "" and not (tmp_path / "out").exists()
 
 
@@ -329,12 +341,16 @@ def test_unwritable_or_used_out_is_one_error_line(smoke_run, tmp_path, capsys):
 
 
 def test_missing_default_checkpoint_and_baseline(tmp_path, capsys, monkeypatch):
+  """Without the shipped checkpoint, --policy ppo is one line naming --checkpoint; without
+  detumble_jax/baseline.py (made unimportable here), --policy baseline one naming it."""
+  import detumble_jax  # pylint: disable=import-outside-toplevel
   monkeypatch.setattr(eval_lib, "DEFAULT_CHECKPOINT", tmp_path / "missing")
   rc, _, err = run_main(["--out", tmp_path / "o"], capsys)
   assert rc == 2 and err.count("\n") == 1 and "--checkpoint" in err
-  if not (ROOT / "detumble_jax" / "baseline.py").exists():
-    rc, _, err = run_main(["--policy", "baseline", "--out", tmp_path / "o"], capsys)
-    assert rc == 2 and err.count("\n") == 1 and "baseline.py" in err
+  monkeypatch.setitem(sys.modules, "detumble_jax.baseline", None)  # import: ModuleNotFoundError
+  monkeypatch.delattr(detumble_jax, "baseline", raising=False)
+  rc, _, err = run_main(["--policy", "baseline", "--out", tmp_path / "o"], capsys)
+  assert rc == 2 and err.count("\n") == 1 and "baseline.py" in err, err
   assert not (tmp_path / "o").exists()
 
 

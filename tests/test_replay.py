@@ -1,5 +1,6 @@
 """The C MuJoCo replayer: parity with the MJX env, its physics on its own, no JAX on its path."""
 
+import collections
 import pathlib
 import subprocess
 import sys
@@ -126,25 +127,46 @@ def test_replay_matches_mjx_env_with_com_offset(rp_paper, mjx):
   assert_parity(rp, mjx, draw, np.zeros((20, 20)))
 
 
-def test_implausible_state_check_agrees_in_numpy_and_jax(rp):
-  """observe.implausible gives the same verdict on numpy (replay) and jax (env) arrays."""
+def test_implausible_state_check_gives_the_worked_verdicts(rp_paper):
+  """observe.implausible on numpy (replay) and jax (env) arrays: a state beyond any of its
+  limits (1 m/s for the base and the target, their norm; 3 rad/s; 10 rad/s for a joint) or
+  not finite is implausible, one a thousandth inside each limit is not."""
+  rp = rp_paper
   d = mujoco.MjData(rp.model)
   mujoco.mj_resetDataKeyframe(rp.model, d, rp.idx.keyframe)
-  term = rp.cfg.termination
-  cases = {"rest": (0, 0.0), "nan qpos": (None, np.nan), "fast base": (0, 1.5),
-           "fast target spin": (rp.idx.target_qvel[3], 3.5), "fast joint": (rp.idx.arm_qvel[2], 11.0),
-           "just below": (rp.idx.target_qvel[0], 0.99)}
-  for name, (dof, value) in cases.items():
+  term, idx = rp.cfg.termination, rp.idx
+  assert (term.max_body_speed, term.max_body_rate, term.max_joint_speed) == (1.0, 3.0, 10.0)
+  below, above = 1.0 - 1e-3, 1.0 + 1e-3
+  per_axis = 1.0 / np.sqrt(3.0)  # a speed of 1 along the diagonal: each axis 0.577
+  cases = {  # name: (qvel entries {dof: value}, nan qpos, expected verdict)
+      "rest": ({}, False, False),
+      "nan qpos": ({}, True, True),
+      "base just below": ({idx.base_qvel[0]: below}, False, False),
+      "base just above": ({idx.base_qvel[0]: above}, False, True),
+      "target diagonal below": ({idx.target_qvel[i]: below * per_axis for i in range(3)},
+                                False, False),
+      "target diagonal above": ({idx.target_qvel[i]: above * per_axis for i in range(3)},
+                                False, True),
+      "target spin just below": ({idx.target_qvel[3]: 3.0 * below}, False, False),
+      "target spin just above": ({idx.target_qvel[3]: 3.0 * above}, False, True),
+      "base spin just above": ({idx.base_qvel[5]: 3.0 * above}, False, True),
+      "joint just below": ({idx.arm_qvel[2]: -10.0 * below}, False, False),
+      "joint just above": ({idx.arm_qvel[2]: -10.0 * above}, False, True),
+      "nan joint rate": ({idx.arm_qvel[9]: np.nan}, False, True),
+  }
+  def verdict(qpos, qvel):
+    xp = jp if isinstance(qpos, jax.Array) else np
+    kin = observe.read_kinematics(qpos, qvel, idx, xp.asarray(rp.base_com),
+                                  xp.asarray(rp.nominal_ipos))
+    return observe.implausible(qpos, qvel, kin, idx, term)
+  jax_verdict = jax.jit(verdict)
+  for name, (entries, nan_qpos, expected) in cases.items():
     qpos, qvel = np.array(d.qpos), np.zeros(rp.model.nv)
-    if dof is None:
-      qpos[0] = value
-    else:
+    qpos[0] = np.nan if nan_qpos else qpos[0]
+    for dof, value in entries.items():
       qvel[dof] = value
-    kin = observe.read_kinematics(qpos, qvel, rp.idx, rp.base_com, rp.nominal_ipos)
-    jkin = observe.read_kinematics(jp.asarray(qpos), jp.asarray(qvel), rp.idx,
-                                   jp.asarray(rp.base_com), jp.asarray(rp.nominal_ipos))
-    expected = bool(observe.implausible(jp.asarray(qpos), jp.asarray(qvel), jkin, rp.idx, term))
-    assert bool(observe.implausible(qpos, qvel, kin, rp.idx, term)) == expected, name
+    assert bool(verdict(qpos, qvel)) == expected, f"numpy: {name}"
+    assert bool(jax_verdict(jp.asarray(qpos), jp.asarray(qvel))) == expected, f"jax: {name}"
 
 
 def test_target_is_compiled_general_and_params_are_restored(rp):
@@ -168,7 +190,8 @@ def test_randomized_target_conserves_momentum(rp):
   np.testing.assert_allclose(ep["p0"], draw.mass * draw.v0, rtol=1e-9)
   np.testing.assert_allclose(ep["v_deb"][0], draw.v0, atol=1e-12)
   np.testing.assert_allclose(ep["w_deb"][0], draw.w0, atol=1e-12)
-  # implicitfast's O(dt) error while the soft welds catch the target, as in test_scene
+  # implicitfast's O(dt) error while the soft welds catch the target, as in test_scene:
+  # measured 1.0e-5 of |p0| and 2.0e-5 of |L0|
   np.testing.assert_allclose(ep["p_final"], ep["p0"], atol=1e-4 * np.linalg.norm(ep["p0"]))
   np.testing.assert_allclose(ep["L_final"], ep["L0"], atol=1e-4 * np.linalg.norm(ep["L0"]))
 
@@ -181,10 +204,12 @@ def test_zero_policy_shares_momentum(rp_paper):
   ep = replay.run_episode(rp, draw, ZeroPolicy(), np.random.default_rng(6).normal(size=(steps + 1, 6)))
   total = float(rp.model.body_subtreemass[0]) - rp.cfg.platform.target_mass + draw.mass
   assert ep["mass_total"] == pytest.approx(total)
+  # measured: the CoM velocity within 1.9e-6 of m_deb |v0| / M (the welds' catch, as above);
+  # the two bodies' rates within 1.5e-4 of |w_base| (the grasp's internal motion at 15 s)
   np.testing.assert_allclose(ep["v_com_final"], draw.mass * draw.v0 / total,
-                             rtol=0, atol=1e-4 * np.linalg.norm(draw.v0) * draw.mass / total)
+                             rtol=0, atol=1e-5 * np.linalg.norm(draw.v0) * draw.mass / total)
   np.testing.assert_allclose(ep["w_deb"][-1], ep["w_base"][-1],
-                             atol=1e-2 * np.linalg.norm(ep["w_base"][-1]))
+                             atol=1e-3 * np.linalg.norm(ep["w_base"][-1]))
   assert np.all(ep["wrench"] == 0.0) and not ep["unstable"].any()
 
 
@@ -408,14 +433,28 @@ def test_engine_counts_the_pairs_in_penetration_as_run_episode(rp_paper):
 
 
 def test_engine_calls_each_shared_function_once_per_lane(rp_paper):
-  """The env step's array functions broadcast over the episode axis: rows.Block runs each
-  on whole lanes, not once per episode."""
+  """The policy step's functions (task.py) broadcast over the episode axis: rows.Block
+  checks each against the per-episode calls once, on the first lane (2 calls of one
+  episode, 1 of the lane), then runs it once per lane. 4 episodes in 2 lanes of 2, 5 steps:
+  a lane calls the kinematics once at its start and once a step, begin once, actuate and
+  settle once a step; per episode they would be called twice as often."""
+  steps, calls = 5, collections.Counter()
+
+  def counted(name, fn):
+    def call(*args):
+      calls[name] += 1
+      return fn(*args)
+    return call
   with episodes.Engine(rp_paper.cfg) as engine:
+    for name, block in vars(engine.shared).items():
+      block.fn = counted(name, block.fn)
+      block.each = rows.per_row(block.fn)
     draws = [rp_paper.draw(np.random.default_rng(s).random(initial.N_UNIFORMS)) for s in range(4)]
-    engine.block(draws, np.zeros((4, 6, 6)), ZeroPolicy)
-    shared = vars(engine.shared)
-  assert shared and all(fn.broadcasts for fn in shared.values()), \
-      {name: fn.broadcasts for name, fn in shared.items()}
+    engine.block(draws, np.zeros((4, steps + 1, 6)), ZeroPolicy)
+    names = set(vars(engine.shared))
+  per_lane = {"kinematics": 1 + steps, "begin": 1}
+  want = {name: 2 * per_lane.get(name, steps) + 2 for name in names}
+  assert names == {"kinematics", "begin", "actuate", "settle"} and dict(calls) == want
 
 
 def test_block_runs_a_function_on_the_block_only_where_it_broadcasts():

@@ -6,7 +6,10 @@ curriculum's level is 0.71 (it reaches 1 at 70 % of the 196.6 M steps): the eval
 draws targets from the full range, so the ratio waits for the curriculum, not for PPO
 (docs/experiments.md). Here the budget is ITERATIONS training steps of the paper's 16384
 envs x 24 steps and the level reaches 1 at END_FRACTION of it; everything else is the
-paper's. The values were chosen by a sweep on one GPU (tools/sweep.py; bench/README.md).
+paper's. These first values follow from the paper run's curve (level 1 well before the
+budget's end, about 49 M env steps: 36 s at the paper run's 1.38 M env steps/s on one
+H100); tools/sweep.py is the tool to tune them on a GPU (docs/experiments.md, "Time to a
+policy").
 """
 
 from ml_collections import config_dict

@@ -114,7 +114,8 @@ def test_resume_after_first_checkpoint_matches_straight_run(smoke_run, tmp_path,
   wall_before = checkpoints.latest(killed)[2]["wall_s"]
   built = []  # the envs the resumed run trains on: ppo.train's arguments
   original = train.ppo_train_args
-  monkeypatch.setattr(train, "ppo_train_args", lambda cfg: built.append(original(cfg)) or built[-1])
+  monkeypatch.setattr(train, "ppo_train_args",
+                      lambda cfg, done: built.append(original(cfg, done)) or built[-1])
   assert train.main(["--resume", str(killed), "--quiet"]) == 0
   straight = {(r["source"], r["env_steps"]): r for r in rows(smoke_run)}
   resumed = {(r["source"], r["env_steps"]): r for r in rows(killed)}
@@ -122,11 +123,11 @@ def test_resume_after_first_checkpoint_matches_straight_run(smoke_run, tmp_path,
   assert evaluation(want) and evaluation(made_up) == evaluation(want)
   assert made_up["curriculum_level"] == want["curriculum_level"] < 1.0  # mid-ramp
   (args,) = built
-  curriculum = args["environment"].config.curriculum
+  env = args["environment"]
   num_envs = checkpoints.read_config(smoke_run)["ppo"]["num_envs"]
-  assert curriculum.start_steps_per_env * num_envs == steps[0]
-  level = float(initial.curriculum_level(curriculum.start_steps_per_env,
-                                         args["environment"].config))
+  assert env.schedule.start_steps_per_env * num_envs == steps[0]
+  level = float(initial.curriculum_level(env.schedule.start_steps_per_env, env.config,
+                                         env.schedule))
   assert level == pytest.approx(want["curriculum_level"])
   _, _, straight_meta = checkpoints.latest(smoke_run)
   _, _, resumed_meta = checkpoints.latest(killed)

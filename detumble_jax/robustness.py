@@ -107,25 +107,36 @@ SUITE = (
 )
 CONDITIONS = tuple(c.name for c in SUITE)
 _S, _A = config_lib.FLIGHT_SENSING, config_lib.FLIGHT_ACTUATION
+
+
+def as_flown(sensing=None, actuation=None):
+  """Env change for the flight suite: Table I's exact sensors and continuous wrench (the
+  default groups, whatever the policy's config had), then the given sensor and actuator
+  values; each condition means the same for a policy trained with or without them."""
+  exact = config_lib.default_config()
+  return with_values(sensing={**exact.sensing.to_dict(), **(sensing or {})},
+                     actuation={**exact.actuation.to_dict(), **(actuation or {})})
+
+
 FLIGHT_SUITE = (
-    Condition("table_i", env=copy.deepcopy),  # the exact sensors, the continuous wrench
-    Condition("gyro_tactical", env=with_values(sensing=config_lib.IMU_PRESETS["tactical"])),
-    Condition("gyro_navigation", env=with_values(sensing=config_lib.IMU_PRESETS["navigation"])),
-    Condition("base_velocity", env=with_values(
+    Condition("table_i", env=as_flown()),  # the exact sensors, the continuous wrench
+    Condition("gyro_tactical", env=as_flown(sensing=config_lib.IMU_PRESETS["tactical"])),
+    Condition("gyro_navigation", env=as_flown(sensing=config_lib.IMU_PRESETS["navigation"])),
+    Condition("base_velocity", env=as_flown(
         sensing={"base_velocity_sigma": _S["base_velocity_sigma"]})),
-    Condition("encoders", env=with_values(sensing={
+    Condition("encoders", env=as_flown(sensing={
         "encoder_counts": _S["encoder_counts"], "encoder_noise": _S["encoder_noise"]})),
-    Condition("target_latency", env=with_values(
+    Condition("target_latency", env=as_flown(
         sensing={"target_latency_steps": _S["target_latency_steps"]})),
-    Condition("thrusters_pwm", env=with_values(
+    Condition("thrusters_pwm", env=as_flown(
         actuation={"thruster_min_on_time": _A["thruster_min_on_time"]})),
-    Condition("thruster_errors", env=with_values(actuation={
+    Condition("thruster_errors", env=as_flown(actuation={
         "thruster_scale_sigma": _A["thruster_scale_sigma"],
         "misalignment_sigma": _A["misalignment_sigma"]})),
-    Condition("wrench_delay", env=with_values(
+    Condition("wrench_delay", env=as_flown(
         actuation={"wrench_delay_steps": _A["wrench_delay_steps"]})),
-    Condition("flight_navigation", env=with_values(**flight_values("navigation"))),
-    Condition("flight_all", env=with_values(**flight_values("tactical"))),  # experiments/flight.py's
+    Condition("flight_navigation", env=as_flown(**flight_values("navigation"))),
+    Condition("flight_all", env=as_flown(**flight_values("tactical"))),  # experiments/flight.py's
 )
 SUITES = {"robustness": SUITE, "flight": FLIGHT_SUITE}
 

@@ -154,3 +154,21 @@ def test_flight_suite_runs_end_to_end(tmp_path):
   for name in res["conditions"]:
     for kind in robustness.POLICIES:
       assert np.isfinite(res["results"][name][kind]["residuals"]["v_deb"]["mean"])
+
+
+def test_flight_conditions_mean_the_same_for_a_policy_trained_as_flown():
+  """The flight suite's conditions set every sensor and actuator: under table_i a config
+  trained with the flight models (experiments/flight.py) is Table I's, and each sensor's
+  condition turns that sensor alone on, whatever the policy's own config held."""
+  from detumble_jax import actuation, config as config_lib, sensing  # pylint: disable=C0415
+  from detumble_jax.experiments import flight  # pylint: disable=import-outside-toplevel
+  trained, table_i = flight.config().env, config_lib.default_config()
+  for cond in robustness.FLIGHT_SUITE:
+    a, b = cond.env(trained), cond.env(table_i)
+    assert a.sensing.to_dict() == b.sensing.to_dict(), cond.name
+    assert a.actuation.to_dict() == b.actuation.to_dict(), cond.name
+  exact = robustness.condition_config(trained, "table_i", robustness.FLIGHT_SUITE)
+  assert not sensing.active(exact) and not actuation.active(exact)
+  gyro = robustness.condition_config(trained, "gyro_tactical", robustness.FLIGHT_SUITE)
+  assert gyro.sensing.gyro_arw > 0 and gyro.sensing.base_velocity_sigma == 0
+  assert not actuation.active(gyro)

@@ -101,6 +101,17 @@ def steps(run_dir) -> list:
     return sorted(mngr.all_steps())
 
 
+def saved_steps(run_dir) -> list:
+  """The steps of checkpoints/ whose folders Orbax finished (renamed from their temporary
+  names), oldest first, from the listing alone: no Orbax manager, so that an interrupt's
+  cleanup can ask from any thread."""
+  try:
+    names = [p.name for p in (pathlib.Path(run_dir) / CKPT_DIR).iterdir() if p.is_dir()]
+  except OSError:
+    return []
+  return sorted(int(n) for n in names if n.isdigit())
+
+
 def latest_intact(run_dir):
   """(step, params tree, meta, passed over) of the newest checkpoint that restores and whose
   parameters are finite; passed over: [(step, why)] of the newer ones, newest first.
@@ -176,9 +187,20 @@ def read_config(run_dir) -> dict:
   if not path.is_file():
     raise CheckpointError(f"no {CONFIG_FILE} in {run_dir}")
   try:
-    return json.loads(path.read_text())
+    return json.loads(path.read_bytes().decode("utf-8"))
+  except UnicodeDecodeError as e:
+    raise CheckpointError(f"{path} is not UTF-8 text (byte {e.start} is "
+                          f"{e.object[e.start]:#04x})") from e
   except json.JSONDecodeError as e:
     raise CheckpointError(f"{path} is not valid JSON: {e.msg}") from e
+
+
+def read_experiment(run_dir):
+  """The config of a run or checkpoint directory (experiment.from_dict of its config.json;
+  its lines name the file)."""
+  from detumble_jax import experiment, rundir  # pylint: disable=import-outside-toplevel
+  path = pathlib.Path(run_dir) / CONFIG_FILE
+  return experiment.from_dict(read_config(run_dir), source=rundir.recorded_path(path))
 
 
 def write_config(run_dir, text: str) -> None:
@@ -192,8 +214,8 @@ def write_config(run_dir, text: str) -> None:
 
 def load_policy(checkpoint_dir):
   """The newest checkpoint of a run directory as a NumPy obs(66,) -> action(20,) MlpPolicy."""
-  from detumble_jax import experiment, policy  # pylint: disable=import-outside-toplevel
-  cfg = experiment.from_dict(read_config(checkpoint_dir))
+  from detumble_jax import policy  # pylint: disable=import-outside-toplevel
+  cfg = read_experiment(checkpoint_dir)
   try:
     step, tree, _ = latest(checkpoint_dir)
   except CheckpointError:

@@ -18,6 +18,7 @@ fd (signal.set_wakeup_fd) as it arrives; where the command has not stopped GRACE
 cleanups itself, prints the line and ends the process (os._exit).
 """
 
+import _thread
 import argparse
 import contextlib
 import math
@@ -38,6 +39,7 @@ GRACE_S = 3.0
 # s: from the handler's exception to the end of the command (the guards' cleanups, closing
 # Orbax's threads); beyond it the exception was swallowed.
 SWALLOWED_S = 10.0
+POKE_S = 0.5  # s between the watcher's pokes of a main thread that swallowed the interrupt
 LOCK_WAIT_S = 5.0  # s the watcher waits for a cleanup that the main thread is running
 PACKAGES = ("detumble_jax", "tools", "experiments")  # whose exception classes are named errors
 PROGRESS_S = 30.0  # s between progress lines where stderr is not a terminal
@@ -54,11 +56,11 @@ class SizeError(ValueError):
 
 
 class Interrupted(KeyboardInterrupt):
-  """SIGINT or SIGTERM, raised in the main thread; note: what the guards kept (guard())."""
+  """SIGINT or SIGTERM, raised in the main thread."""
 
   def __init__(self, signum: int):
     super().__init__(signal.Signals(signum).name)
-    self.signum, self.note = signum, None
+    self.signum = signum
 
 
 class Parser(argparse.ArgumentParser):
@@ -97,6 +99,8 @@ def message(e: BaseException) -> str:
 
 # --- guards: what an interrupted or failed command cleans up, and says it kept ---------------
 _guards = []  # innermost last: [Guard]
+_notes = []  # the notes of the guards that an interrupted command left, innermost first
+_cleaning = 0  # guard cleanups running: the handler raises no interrupt into them
 _lock = threading.RLock()  # the main thread's unwinding against the watcher's forced stop
 
 
@@ -107,10 +111,15 @@ class Guard:
     self.note_fn, self.cleanup_fn, self.cleaned = note, cleanup, False
 
   def cleanup(self):
+    global _cleaning  # pylint: disable=global-statement
     with _lock:
       if not self.cleaned and self.cleanup_fn is not None:
         self.cleaned = True
-        self.cleanup_fn()
+        _cleaning += 1
+        try:
+          self.cleanup_fn()
+        finally:
+          _cleaning -= 1
 
   def note(self) -> str:
     return self.note_fn() if callable(self.note_fn) else self.note_fn
@@ -118,31 +127,52 @@ class Guard:
 
 @contextlib.contextmanager
 def guard(note, cleanup=None):
-  """Within: an exception runs cleanup() (once), and an interrupt is reported with note
-  (a string, or a function giving it after the cleanup) unless a guard inside gave one."""
+  """Within: an exception runs cleanup() (once); an interrupt (whatever exception a library
+  made of it) is reported with the innermost guard's note: a string, or a function giving
+  it after the cleanup (None: the next guard out says it)."""
   g = Guard(note, cleanup)
   _guards.append(g)
   try:
     yield g
   except BaseException as e:
     g.cleanup()
-    if isinstance(e, Interrupted) and e.note is None:
-      e.note = g.note()
+    if isinstance(e, KeyboardInterrupt) or _interrupt_pending():
+      text = g.note()
+      if text is not None:
+        _notes.append(text)
     raise
   finally:
     _guards.remove(g)
 
 
-def _forced_note(signum: int) -> str:
+def _unwinding(exc) -> bool:
+  """Whether exc (the exception being handled) is a KeyboardInterrupt or was raised while
+  handling one (its __context__ chain)."""
+  seen = 0
+  while exc is not None and seen < 100:
+    if isinstance(exc, KeyboardInterrupt):
+      return True
+    exc, seen = exc.__context__, seen + 1
+  return False
+
+
+def _interrupt_pending() -> bool:
+  """Whether the handler has raised Interrupted in this command."""
+  return bool(_active) and _active[0] is not None and _active[0].raised is not None
+
+
+def _forced_note(signum: int) -> str:  # pylint: disable=unused-argument
   """The watcher's stop: every guard's cleanup (innermost first), then the innermost note."""
-  note = None
+  notes = list(_notes)
   for g in reversed(list(_guards)):
     try:
       g.cleanup()
-      note = note or g.note()
+      text = g.note()
     except Exception as e:  # pylint: disable=broad-except
-      note = note or f"cleanup failed: {message(e)}"
-  return note or "stopped"
+      text = f"cleanup failed: {message(e)}"
+    if text is not None:
+      notes.append(text)
+  return notes[0] if notes else "stopped"
 
 
 def interrupted_line(signum: int, note) -> str:
@@ -156,8 +186,10 @@ class _Signals:
 
   def __init__(self):
     self.first = None  # (signum, time) of the first signal
-    self.raised = None  # time the handler raised
-    self.done = False
+    self.raised = None  # time the handler first raised
+    self.handled = self.poked = -math.inf  # times the handler last ran, the watcher last poked
+    self.pokes = 0  # the watcher's pokes not yet read back from the wakeup fd
+    self.done = False  # the command caught the interrupt (or ended): no more raising
     self.read_fd, self.write_fd = os.pipe()
     os.set_blocking(self.write_fd, False)
     # a signal that the parent had ignored (a shell's background job: SIGINT) stays so
@@ -170,34 +202,54 @@ class _Signals:
     self.thread.start()
 
   def handler(self, signum, frame):  # pylint: disable=unused-argument
-    if self.raised is not None or self.done:
-      return  # the command is stopping: its cleanups run; a second signal is the watcher's
-    self.raised = time.monotonic()
+    """Raises Interrupted, once; again where the first was swallowed (the main thread runs
+    on, handling no KeyboardInterrupt), not while it unwinds (handling one)."""
+    self.handled = time.monotonic()
+    if self.done:
+      return
+    if self.raised is not None and (_unwinding(sys.exc_info()[1]) or _cleaning):
+      return  # unwinding: the guards' cleanups run
+    if self.raised is None:
+      self.raised = self.handled
     raise Interrupted(signum)
 
   def watch(self):
+    """Reads the signals from the wakeup fd; pokes the main thread while the command has
+    not stopped; stops it (force) where it does not."""
     while True:
-      wait = None
-      if self.first is not None:
-        limit = SWALLOWED_S if self.raised is not None else GRACE_S
-        start = self.raised if self.raised is not None else self.first[1]
-        wait = max(0.0, start + limit - time.monotonic())
-      ready, _, _ = select.select([self.read_fd], [], [], wait)
-      if not ready:
-        if self.raised is None or time.monotonic() >= self.raised + SWALLOWED_S:
-          self.force(self.first[0])
-        continue
-      data = os.read(self.read_fd, 64)
-      if not data:  # closed: the command ended
-        os.close(self.read_fd)
-        return
-      for signum in data:
-        if signum not in SIGNALS:
-          continue
-        if self.first is None:
-          self.first = (signum, time.monotonic())
-        else:
-          self.force(signum)
+      ready, _, _ = select.select([self.read_fd], [], [], None if self.first is None else POKE_S)
+      if ready:
+        data = os.read(self.read_fd, 64)
+        if not data:  # closed: the command ended
+          os.close(self.read_fd)
+          return
+        for signum in data:
+          if signum not in SIGNALS:
+            continue
+          if self.pokes:
+            self.pokes -= 1
+          elif self.first is None:
+            self.first = (signum, time.monotonic())
+          else:
+            self.force(signum)  # a second signal: stop now
+      if self.first is not None and not self.done:
+        self.check(self.first[0])
+
+  def check(self, signum):
+    """Forces the stop of a main thread that has not taken the handler for GRACE_S, or not
+    ended SWALLOWED_S after it raised; else pokes it (the handler raises again where the
+    interrupt was swallowed)."""
+    now = time.monotonic()
+    if self.raised is None:
+      if now - self.first[1] > GRACE_S:
+        self.force(signum)
+      return
+    if now - self.raised > SWALLOWED_S or (self.handled < self.poked
+                                           and now - self.poked > GRACE_S):
+      self.force(signum)
+    elif self.handled >= self.poked:
+      self.poked, self.pokes = now, self.pokes + 1
+      _thread.interrupt_main(signum)
 
   def force(self, signum):
     """Stops the command from this thread: the guards' cleanups, the line, os._exit.
@@ -239,7 +291,7 @@ def run_main(body, argv=None, prefix="", exit_now=None) -> int:
     main_thread = threading.current_thread() is threading.main_thread()
     _active.append(_Signals() if main_thread else None)
   try:
-    code, line = _run(body, argv, prefix)
+    code, line = _run(body, argv, prefix, _active[-1] if outer else None)
   finally:
     if outer:
       signals = _active.pop()
@@ -254,16 +306,21 @@ def run_main(body, argv=None, prefix="", exit_now=None) -> int:
   return code
 
 
-def _run(body, argv, prefix):
+def _run(body, argv, prefix, signals):
   """(exit code, line to print or None) of body(argv)."""
+  del _notes[:]
   try:
     return body(argv), None
-  except KeyboardInterrupt as e:  # Interrupted, or a KeyboardInterrupt of another origin
-    signum = getattr(e, "signum", signal.SIGINT)
-    return 128 + signum, interrupted_line(signum, getattr(e, "note", None))
   except SystemExit:
     raise
   except BaseException as e:  # pylint: disable=broad-except
+    if signals is not None:
+      signals.done = True  # caught: the handler raises no more
+    # an interrupt, or what a library made of it (a callback's wrapper turns it into its error)
+    if isinstance(e, KeyboardInterrupt) or (signals is not None and signals.raised is not None):
+      signum = getattr(e, "signum", None) or (signals.first[0] if signals and signals.first
+                                              else signal.SIGINT)
+      return 128 + signum, interrupted_line(signum, _notes[0] if _notes else None)
     if is_named(e):
       return EXIT_BAD_INPUT, f"{prefix}error: {message(e)}"
     traceback.print_exc()
@@ -288,6 +345,18 @@ def available_memory() -> int:
     if limit != "max":
       avail = min(avail, int(limit) - used)
   return avail
+
+
+def bytes_per_step(make) -> int:
+  """Bytes per step of what make(steps) returns (arrays, in dicts and tuples): make(2)'s
+  less make(1)'s, for sizes linear in the steps."""
+  def size(x):
+    if isinstance(x, dict):
+      return sum(size(v) for v in x.values())
+    if isinstance(x, tuple):
+      return sum(size(v) for v in x)
+    return getattr(x, "nbytes", 0)
+  return size(make(2)) - size(make(1))
 
 
 def gigabytes(n: float) -> str:

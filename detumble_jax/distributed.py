@@ -14,6 +14,11 @@ Settings, a flag winning over its environment variable:
 Any one of them set makes the run distributed; JAX finds the missing ones on Slurm, Open MPI,
 Kubernetes and Cloud TPU. The coordinator listens on every interface of process 0's host
 unless JAX_COORDINATOR_BIND_ADDRESS (read by JAX) names one.
+
+Connecting waits at most --coordinator-timeout seconds (CONNECT_TIMEOUT_S) for every process,
+with a progress line every PROGRESS_S; then one error line names the address that did not
+answer. JAX's own wait would end the process with a C++ abort, so a watchdog thread ends it
+first, before JAX's longer deadline.
 """
 
 import contextlib
@@ -21,6 +26,10 @@ import dataclasses
 import io
 import json
 import os
+import socket
+import sys
+import threading
+import time
 import warnings
 from typing import NamedTuple, Optional
 
@@ -29,6 +38,11 @@ import numpy as np
 ENV_VARS = {"coordinator": "JAX_COORDINATOR_ADDRESS", "num_processes": "JAX_NUM_PROCESSES",
             "process_id": "JAX_PROCESS_ID"}
 TRAIN, DONE, REFUSED = "train", "done", "refused"  # process 0's word to the others
+CONNECT_TIMEOUT_S = 60.0  # s for every process to reach the coordinator (--coordinator-timeout)
+PROGRESS_S = 10.0  # s between the lines of a process waiting for the others
+# s beyond our own deadline given to JAX's: its end of the wait is a C++ abort (a 14-line
+# trace, "another task died"), which our watchdog's line and exit come before
+JAX_DEADLINE_MARGIN_S = 30
 
 
 class DistributedError(ValueError):
@@ -104,18 +118,36 @@ def check_address(address: str) -> None:
     raise DistributedError(f"coordinator {address!r} is not HOST:PORT (e.g. 10.0.0.1:1234)")
 
 
-def initialize(s: Settings) -> None:
+def initialize(s: Settings, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
   """jax.distributed.initialize with these settings; before anything starts a JAX backend.
 
-  DistributedError (one line) when JAX refuses them or the processes cannot connect.
+  DistributedError (one line) when JAX refuses them or the coordinator's host does not
+  resolve; a process whose peers do not all connect within timeout_s ends with one line
+  naming the coordinator's address (connect_watchdog).
   """
   import jax  # pylint: disable=import-outside-toplevel
+  # JAX's preemption service catches SIGTERM for its sync points (which train does not use),
+  # and with it the command's own stop (cli.run_main): off, so that SIGTERM stops a process
+  jax.config.update("jax_enable_preemption_service", False)
+  who = (f"process {s.process_id} of {s.num_processes}"
+         if None not in (s.process_id, s.num_processes) else "this process")
+  connected = threading.Event()
+  if s.coordinator is not None:
+    threading.Thread(target=connect_watchdog, args=(connected, s, who, timeout_s),
+                     name="coordinator watchdog", daemon=True).start()
   try:
+    if s.coordinator is not None:
+      check_resolves(s.coordinator)  # DistributedError, as it is
     jax.distributed.initialize(coordinator_address=s.coordinator, num_processes=s.num_processes,
-                               process_id=s.process_id)
+                               process_id=s.process_id,
+                               initialization_timeout=int(timeout_s) + JAX_DEADLINE_MARGIN_S)
+  except DistributedError:
+    raise
   except (ValueError, TypeError, RuntimeError) as e:  # JaxRuntimeError is a RuntimeError
     first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
     raise DistributedError(f"jax.distributed.initialize failed: {first}") from e
+  finally:
+    connected.set()
   from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
   # On the CPU, Gloo's first collective over a set of devices waits at most 30 s for every
   # process to arrive; the later ones wait as long as they need. Made now, while every
@@ -124,6 +156,39 @@ def initialize(s: Settings) -> None:
   multihost_utils.sync_global_devices("detumble_jax.distributed: connected")
   if jax.process_count() > 1:
     use_legacy_pmap()  # before Brax's first pmap
+
+
+def check_resolves(address: str) -> None:
+  """DistributedError unless the coordinator's host name resolves."""
+  host, _, port = address.rpartition(":")
+  try:
+    socket.getaddrinfo(host.strip("[]"), int(port), type=socket.SOCK_STREAM)
+  except (socket.gaierror, UnicodeError) as e:
+    raise DistributedError(f"coordinator {address}: host {host!r} does not resolve "
+                           f"({getattr(e, 'strerror', None) or e})") from None
+
+
+def connect_watchdog(connected: threading.Event, s: Settings, who: str, timeout_s: float):
+  """While this process connects: a line every PROGRESS_S, then, at timeout_s, the error
+  line and the end of the process (exit code 2; nothing was written yet)."""
+  from detumble_jax import cli  # pylint: disable=import-outside-toplevel
+  t0 = time.monotonic()
+  print(f"{who}: connecting to the coordinator at {s.coordinator} (waiting up to "
+        f"{timeout_s:g} s for {s.num_processes or 'every'} processes)", flush=True)
+  while not connected.wait(min(PROGRESS_S, max(0.0, t0 + timeout_s - time.monotonic()))):
+    waited = time.monotonic() - t0
+    if waited >= timeout_s:
+      if s.process_id == 0:
+        why = (f"not every one of the {s.num_processes} processes connected to the "
+               f"coordinator at {s.coordinator} (this process) within {timeout_s:g} s")
+      else:
+        why = (f"the coordinator at {s.coordinator} did not answer within {timeout_s:g} s "
+               "(is process 0 running, and is the address reachable from here?)")
+      os.write(2, f"error: {who}: {why}; --coordinator-timeout sets the wait\n".encode())
+      sys.stdout.flush()
+      os._exit(cli.EXIT_BAD_INPUT)  # pylint: disable=protected-access
+    print(f"{who}: still waiting for the coordinator at {s.coordinator} ({waited:.0f} s of "
+          f"{timeout_s:g} s)", flush=True)
 
 
 def use_legacy_pmap() -> bool:

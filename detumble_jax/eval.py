@@ -28,22 +28,14 @@ import time
 
 import numpy as np
 
-from detumble_jax import (episodes, metrics, policy as policy_lib, replay, report, robustness,
-                          rundir, video)
+from detumble_jax import (cli, episodes, metrics, policy as policy_lib, replay, report,
+                          robustness, rundir, video)
 
-EXIT_BAD_INPUT = 2
 DEFAULT_CHECKPOINT = rundir.SHIPPED_CHECKPOINT
 
 
 class EvalError(ValueError):
   """Bad command-line input."""
-
-
-class _Parser(argparse.ArgumentParser):
-  """argparse whose errors are one EvalError line instead of usage plus message."""
-
-  def error(self, message):
-    raise EvalError(message)
 
 
 EXPORTED = ("onnx", "npz")  # --policy FORMAT:FILE, a policy written by detumble_jax.export
@@ -69,7 +61,7 @@ def exported_policy(text: str):
 
 def parse_args(argv):
   """Command-line arguments, checked."""
-  p = _Parser(prog="python -m detumble_jax.eval", description=__doc__.split("\n")[0])
+  p = cli.Parser(prog="python -m detumble_jax.eval", description=__doc__.split("\n")[0])
   p.add_argument("--checkpoint", default=None,
                  help=f"run directory (config.json + checkpoints/); default {DEFAULT_CHECKPOINT}")
   p.add_argument("--episodes", type=int, default=None,
@@ -118,7 +110,7 @@ def load_env_config(args):
     if not ckpt.is_dir():
       hint = "" if given else " (the shipped policy is not in this checkout; pass --checkpoint)"
       raise checkpoints.CheckpointError(f"checkpoint directory {ckpt} does not exist{hint}")
-    full = experiment.from_dict(checkpoints.read_config(ckpt))  # ConfigError: one line
+    full = checkpoints.read_experiment(ckpt)  # ConfigError: one line
     experiment.validate(full)
     cfg, source = full.env, rundir.recorded_path(ckpt / checkpoints.CONFIG_FILE)
   cfg.curriculum.fixed_level = 1.0  # the full ranges, no curriculum
@@ -145,9 +137,10 @@ def prepare(args):
   else:
     pol = exported_policy(args.policy)
   steps = args.steps or cfg.timing.episode_steps
-  out, staging = report.prepare_out(args.out, args.policy.partition(":")[0])
+  check_memory(rp, args.episodes, steps, policies=1)
+  claim = report.prepare_out(args.out, args.policy.partition(":")[0])
   return dict(cfg=cfg, ckpt=ckpt, source=source, mlp=mlp, rp=rp, policy=pol, steps=steps,
-              out=out, staging=staging)
+              claim=claim)
 
 
 def prepare_suite(args):
@@ -155,22 +148,43 @@ def prepare_suite(args):
   from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
   cfg, ckpt, _ = load_env_config(args)
   mlp = checkpoints.load_policy(ckpt)
-  out, staging = report.prepare_out(args.out, args.suite)
-  return dict(cfg=cfg, ckpt=ckpt, mlp=mlp, out=out, staging=staging)
+  suite = robustness.chosen(robustness.SUITES[args.suite], args.conditions)
+  for cond in suite:
+    c = cond.env(cfg)
+    check_memory(replay.Replayer(c), args.episodes, args.steps or c.timing.episode_steps,
+                 policies=len(robustness.POLICIES))
+  claim = report.prepare_out(args.out, args.suite)
+  return dict(cfg=cfg, ckpt=ckpt, mlp=mlp, claim=claim)
+
+
+def check_memory(rp, n, steps, policies=1) -> None:
+  """cli.SizeError unless n episodes of `steps` policy steps (under each of `policies`
+  policies) fit in memory: the qualitative episode's records, a block's records and inputs,
+  and each episode's residual norms (episodes.npz) for every step."""
+  nq, nv = rp.model.nq, rp.model.nv
+  inputs = cli.bytes_per_step(lambda t: episodes.qualitative_inputs(rp, 0, t))  # noise, normals
+  everything = cli.bytes_per_step(lambda t: replay.records(t, nq, nv))
+  summary = cli.bytes_per_step(lambda t: episodes.block_records(1, t, nq, nv, episodes.SUMMARY))
+  norms = len(metrics.RESIDUALS) * np.dtype(np.float32).itemsize  # episodes.npz's norms
+  block = min(n * policies, episodes.BLOCK)
+  per_step = everything + inputs + block * (summary + inputs) + n * policies * norms
+  cli.check_memory(f"--episodes {n} --steps {steps}", float(per_step) * (steps + 1),
+                   f"{per_step} bytes per policy step: the records of a block of {block} "
+                   f"episodes and {norms} bytes for each episode's residual norms")
 
 
 # --- runs ---------------------------------------------------------------------------------
 def evaluate(args, s):
   """Runs the protocol and the qualitative episode; writes the results into s['staging']."""
   t0 = time.time()
-  steps, stage = s["steps"], s["staging"]
+  steps, stage = s["steps"], s["claim"].staging
   workers = min(args.workers, args.episodes)
-  with episodes.Engine(s["cfg"], workers) as engine:
+  with episodes.Engine(s["cfg"], workers) as engine, cli.progress(args.episodes, steps) as bar:
     draw, noise, flight = episodes.qualitative_inputs(engine.rp, args.seed, steps)
     # the qualitative episode steps while the protocol's physics runs
     qualitative = engine.side(draw, noise, s["policy"], flight=flight)
     cols = episodes.protocol(engine, lambda: s["policy"], args.episodes, args.seed, steps,
-                             args.nominal, side=qualitative)
+                             args.nominal, bar=bar, side=qualitative)
     ep = qualitative.result()
     episodes_wall = time.time() - t0
   report.write_npz(stage / "qualitative.npz", {k: np.asarray(v) for k, v in ep.items()})
@@ -218,37 +232,31 @@ def run_suite(args, s):
              "conditions": [c.name for c in suite],
              "policies": list(robustness.POLICIES), "results": results,
              "wall_s": time.time() - t0}
-  robustness.write(s["staging"], summary)
+  robustness.write(s["claim"].staging, summary)
   return summary
 
 
 def main(argv=None) -> int:
-  """Entry point: one 'error: ...' line and exit code 2 on bad input."""
-  try:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
-    s = prepare(args) if args.suite == "protocol" else prepare_suite(args)
-  except (ValueError, OSError) as e:  # the project's input errors are ValueErrors
-    print(f"error: {e}", file=sys.stderr)
-    return EXIT_BAD_INPUT
-  with report.published(s["staging"], s["out"]):
+  """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input; an
+  interrupt leaves no results and no staging directory."""
+  return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
+  args = parse_args(argv)
+  s = prepare(args) if args.suite == "protocol" else prepare_suite(args)
+  claim = s["claim"]
+  note = f"no results were written (--out {claim.out} is as it was)"
+  with cli.guard(note, lambda: report.abandon(claim)), report.published(claim):
     res = evaluate(args, s) if args.suite == "protocol" else run_suite(args, s)
   if args.suite != "protocol":
     print("\n".join(robustness.table_lines(res["results"])))
-    print(f"results: {s['out']} ({res['wall_s']:.0f} s)")
+    print(f"results: {claim.out} ({res['wall_s']:.0f} s)")
   else:
     print("\n".join(report.report_lines(res)))
-    print(f"results: {s['out']}")
+    print(f"results: {claim.out}")
   return 0
 
 
-def _drop_closed_loop_noise(unraisable, default=sys.unraisablehook):
-  """Drops the 'Event loop is closed' errors Orbax's threads raise after a failed restore."""
-  exc = unraisable.exc_value
-  if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
-    return
-  default(unraisable)
-
-
 if __name__ == "__main__":
-  sys.unraisablehook = _drop_closed_loop_noise  # so a corrupt checkpoint is one error line
   sys.exit(main())

@@ -5,6 +5,7 @@ The configs themselves are built by the registry in the top-level `experiments` 
 
 import ast
 import json
+import sys
 
 from ml_collections import config_dict
 
@@ -191,11 +192,25 @@ LEGACY_NETWORK = {"distribution": "tanh_normal", "init_noise_std": 0.5,
                   "policy_head_init_scale": 1.0}
 
 
-def from_dict(d: dict) -> config_dict.ConfigDict:
-  """A config rebuilt from its JSON form; env keys added since it was saved get defaults.
+# Env groups added after runs were saved, with what a run saved before one ran with: the
+# group's defaults (LEGACY_VALUES where those changed). A saved env without any other group
+# is refused: today's defaults need not be what it ran with (a 20-step run would replay as
+# 750-step episodes without env.timing).
+LEGACY_GROUPS = {
+    "observation": "Table I's raw rates (observation.rate_encoding 'linear', LEGACY_VALUES)",
+    "sensing": "exact sensors (every sensing value 0)",
+    "actuation": "exact, immediate actuators (every actuation value 0)",
+}
+_noted = set()  # the migration lines printed by this process, each printed once
 
-  ConfigError (one line) for a dict without the config's sections or with an unknown or
-  wrongly typed value; validate() checks the values themselves.
+
+def from_dict(d: dict, source: str = "the saved config") -> config_dict.ConfigDict:
+  """A config rebuilt from its JSON form; env keys added since it was saved get defaults,
+  and env groups added since (LEGACY_GROUPS) what it ran with, said in one line on stderr.
+
+  ConfigError (one line) for a dict without the config's sections, without an env group
+  that has no migration, or with an unknown or wrongly typed value; validate() checks the
+  values themselves. source names the config in those lines.
   """
   check_structure(d)
   check_kinds(d)
@@ -204,6 +219,7 @@ def from_dict(d: dict) -> config_dict.ConfigDict:
     if key not in d["network"]:
       cfg.network[key] = old
   env = config_lib.default_config()
+  migrate_groups(d["env"], env, source)
   for dotted, old in LEGACY_VALUES.items():
     if not _has(d["env"], dotted):
       group, leaf = dotted.rsplit(".", 1)
@@ -211,6 +227,25 @@ def from_dict(d: dict) -> config_dict.ConfigDict:
   _merge(env, d["env"])
   cfg.env = env
   return cfg
+
+
+def migrate_groups(saved_env: dict, env: config_dict.ConfigDict, source: str) -> list:
+  """The env groups that saved_env lacks (each with a migration, LEGACY_GROUPS, said in one
+  line); ConfigError for a group lacking without one."""
+  groups = [k for k, v in env.items() if isinstance(v, config_dict.ConfigDict)]
+  missing = [g for g in groups if g not in saved_env]
+  refused = [g for g in missing if g not in LEGACY_GROUPS]
+  if refused:
+    raise ConfigError(
+        f"{source} has no env.{refused[0]} group: a saved config keeps every group it ran "
+        "with (today's defaults need not be what it ran with); restore the group")
+  if missing:
+    line = (f"note: {source} was saved before env.{', env.'.join(missing)} existed: migrated "
+            f"to what it ran with, {'; '.join(LEGACY_GROUPS[g] for g in missing)}")
+    if line not in _noted:
+      _noted.add(line)
+      print(line, file=sys.stderr, flush=True)
+  return missing
 
 
 def _floats_as_floats(d: dict) -> dict:

@@ -21,7 +21,6 @@ axis) and compared with the checkpoint's NumPy MlpPolicy; the max abs difference
   load_npz_policy(path)    the same from an exported .npz, NumPy only
 """
 
-import argparse
 import datetime
 import json
 import os
@@ -31,10 +30,10 @@ import sys
 
 import numpy as np
 
-from detumble_jax import control, observe, rundir
+from detumble_jax import cli, control, observe, rundir
 from detumble_jax import policy as policy_lib
 
-EXIT_BAD_INPUT = 2
+EXIT_BAD_INPUT = cli.EXIT_BAD_INPUT
 DEFAULT_CHECKPOINT = rundir.SHIPPED_CHECKPOINT
 FORMATS = ("onnx", "npz")
 ONNX_OPSET = 17  # Sub, Div, MatMul, Add, Tanh, Clip, Slice: in every runtime since 2022
@@ -203,8 +202,26 @@ class OnnxPolicy:
       raise ExportError(f"{self.path} is not a readable ONNX policy: "
                         f"{type(e).__name__}: {str(e).splitlines()[0][:200]}") from None
     props = self.session.get_modelmeta().custom_metadata_map
-    self.metadata = json.loads(props.get("detumble_jax", "{}"))
+    try:
+      self.metadata = json.loads(props.get("detumble_jax", "{}"))
+    except json.JSONDecodeError:
+      self.metadata = {}
     self.step = self.metadata.get("source", {}).get("checkpoint_step")
+    self._check()
+
+  def _check(self):
+    """ExportError unless the graph takes `obs` (batch, 66) and gives `action` (batch, 20)."""
+    ins, outs = self.session.get_inputs(), self.session.get_outputs()
+    names = ([i.name for i in ins], [o.name for o in outs])
+    if names[0] != [INPUT] or OUTPUT not in names[1]:
+      raise ExportError(f"{self.path} does not fit the policy's interface: its inputs are "
+                        f"{names[0]} and outputs {names[1]}, not [{INPUT!r}] and {OUTPUT!r}")
+    try:
+      out = self(np.zeros((1, observe.OBS_SIZE), np.float32))
+    except Exception as e:  # onnxruntime raises its own types for a graph that does not run
+      raise ExportError(f"{self.path} does not run on a (1, {observe.OBS_SIZE}) observation: "
+                        f"{type(e).__name__}: {str(e).splitlines()[0][:200]}") from None
+    fits(self.path, out)
 
   def __call__(self, obs):
     x = np.asarray(obs, np.float32)
@@ -226,12 +243,70 @@ def load_onnx_policy(path):
 
 
 # --- npz -----------------------------------------------------------------------------------
+def fits(path, action) -> None:
+  """ExportError unless a policy's action for one observation is (1, 20) and finite."""
+  action = np.asarray(action)
+  if action.shape != (1, policy_lib.ACTION_SIZE) or not np.all(np.isfinite(action)):
+    raise ExportError(f"{path} does not fit the policy's interface: a (1, {observe.OBS_SIZE}) "
+                      f"observation gives an action of shape {action.shape}"
+                      f"{'' if np.all(np.isfinite(action)) else ' with non-finite entries'}, "
+                      f"not (1, {policy_lib.ACTION_SIZE})")
+
+
+def npz_arrays(path) -> dict:
+  """The arrays of an exported .npz: ExportError (naming the file) for a file that is no
+  npz policy, lacks an array, or holds arrays of the wrong sizes."""
+  import zipfile  # pylint: disable=import-outside-toplevel
+  if not zipfile.is_zipfile(path):
+    raise ExportError(f"{path} is not an npz policy file (not a complete zip archive; "
+                      "python -m detumble_jax.export --format npz writes one)")
+  try:
+    loaded = np.load(path, allow_pickle=False)
+    if not isinstance(loaded, np.lib.npyio.NpzFile):
+      raise ExportError(f"{path} is not an npz policy file: it holds one array (.npy)")
+    with loaded as z:
+      arrays = {k: z[k] for k in z.files}
+  except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+    if isinstance(e, ExportError):
+      raise
+    raise ExportError(f"{path} is not an npz policy file: {cli.message(e)}") from None
+  need = ["mean", "std", "n_layers", "activation", "distribution"]
+  missing = [k for k in need if k not in arrays]
+  if not missing:
+    n = arrays["n_layers"]
+    if n.shape != () or not np.issubdtype(n.dtype, np.integer) or int(n) < 1:
+      raise ExportError(f"{path}: n_layers is {n!r}, not a positive integer")
+    missing = [f"{k}_{i}" for i in range(int(n)) for k in ("kernel", "bias")
+               if f"{k}_{i}" not in arrays]
+  if missing:
+    raise ExportError(f"{path} is not a complete npz policy: it has no array {missing[0]} "
+                      f"(it has {', '.join(sorted(arrays))})")
+  for key, known in (("activation", policy_lib.ACTIVATIONS),
+                     ("distribution", policy_lib.DISTRIBUTIONS)):
+    if str(arrays[key]) not in known:
+      raise ExportError(f"{path}: {key} {str(arrays[key])!r} is unknown (known: "
+                        f"{', '.join(sorted(known))})")
+  width = observe.OBS_SIZE
+  for key in ("mean", "std"):
+    if arrays[key].shape != (width,):
+      raise ExportError(f"{path}: {key} has shape {arrays[key].shape}, not ({width},)")
+  for i in range(int(arrays["n_layers"])):
+    kernel, bias = arrays[f"kernel_{i}"], arrays[f"bias_{i}"]
+    if kernel.ndim != 2 or kernel.shape[0] != width or bias.shape != kernel.shape[1:]:
+      raise ExportError(f"{path}: layer {i} has kernel {kernel.shape} and bias {bias.shape}, "
+                        f"which do not take its {width} inputs")
+    width = kernel.shape[1]
+  return arrays
+
+
 def load_npz_policy(path):
-  """An exported .npz as an obs (..., 66) -> action (..., 20) callable: NumPy only, float32."""
-  with np.load(path, allow_pickle=False) as z:
-    mean, std, n = z["mean"], z["std"], int(z["n_layers"])
-    layers = [(z[f"kernel_{i}"], z[f"bias_{i}"]) for i in range(n)]
-    act, tanh_head = policy_lib.ACTIVATIONS[str(z["activation"])], str(z["distribution"]) == "tanh_normal"
+  """An exported .npz as an obs (..., 66) -> action (..., 20) callable: NumPy only, float32.
+
+  ExportError (one line, naming the file) for a file that does not fit (npz_arrays, fits)."""
+  z = npz_arrays(path)
+  mean, std, n = z["mean"], z["std"], int(z["n_layers"])
+  layers = [(z[f"kernel_{i}"], z[f"bias_{i}"]) for i in range(n)]
+  act, tanh_head = policy_lib.ACTIVATIONS[str(z["activation"])], str(z["distribution"]) == "tanh_normal"
 
   def policy(obs):
     x = (np.asarray(obs, np.float32) - mean) / std
@@ -239,6 +314,8 @@ def load_npz_policy(path):
       x = x @ kernel + bias
       x = act(x) if i < n - 1 else x
     return np.tanh(x[..., : x.shape[-1] // 2]) if tanh_head else np.clip(x, -1.0, 1.0)
+  with np.errstate(all="ignore"):  # a non-finite action is refused by fits, not warned of
+    fits(path, policy(np.zeros((1, observe.OBS_SIZE), np.float32)))
   return policy
 
 
@@ -363,6 +440,12 @@ def _npz_bytes(arrays):
   return buf.getvalue()
 
 
+def sidecar_path(out) -> pathlib.Path:
+  """FILE.json beside FILE."""
+  out = pathlib.Path(out)
+  return out.with_name(out.name + ".json")
+
+
 def write_export(mlp, cfg, checkpoint, fmt, out):
   """Writes the policy file and its sidecar out.json; returns the sidecar path."""
   out = pathlib.Path(out)
@@ -371,7 +454,7 @@ def write_export(mlp, cfg, checkpoint, fmt, out):
     data = onnx_model(mlp, meta).SerializeToString()
   else:
     data = _npz_bytes({**policy_arrays(mlp), "metadata": np.str_(json.dumps(meta))})
-  side = out.with_name(out.name + ".json")
+  side = sidecar_path(out)
   _atomic_bytes(out, data)
   _atomic_bytes(side, (json.dumps(meta, indent=2) + "\n").encode())
   return side
@@ -399,22 +482,17 @@ def load_exported(path, fmt):
 
 
 # --- command line --------------------------------------------------------------------------
-class _Parser(argparse.ArgumentParser):
-  """argparse whose errors are one ExportError line instead of usage plus message."""
-
-  def error(self, message):
-    raise ExportError(message)
-
-
 def parse_args(argv):
   """Command-line arguments."""
-  p = _Parser(prog="python -m detumble_jax.export", description=__doc__.split("\n")[0])
+  p = cli.Parser(prog="python -m detumble_jax.export", description=__doc__.split("\n")[0])
   p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT),
                  help=f"run directory (config.json + checkpoints/); default {DEFAULT_CHECKPOINT}")
   p.add_argument("--format", required=True, choices=FORMATS)
   p.add_argument("--out", default=None,
                  help="output file (default <checkpoint name>-<step>.<format> here); "
                       "the sidecar is <out>.json")
+  p.add_argument("--force", action="store_true",
+                 help="write over an existing --out and sidecar (never over a run's own files)")
   p.add_argument("--check-steps", type=int, default=CHECK_STEPS,
                  help="policy steps of the replayed check episode (0: no check)")
   args = p.parse_args(argv)
@@ -425,7 +503,7 @@ def parse_args(argv):
 
 def load_checkpoint(path):
   """(MlpPolicy, env config at level 1) of a run directory; CheckpointError on bad input."""
-  from detumble_jax import checkpoints, experiment  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
   path = pathlib.Path(path)
   if not path.is_dir():
     raise checkpoints.CheckpointError(f"checkpoint directory {path} does not exist")
@@ -433,18 +511,65 @@ def load_checkpoint(path):
   if not isinstance(saved, dict) or not isinstance(saved.get("env"), dict):
     raise checkpoints.CheckpointError(f"{path / checkpoints.CONFIG_FILE} has no env section")
   mlp = checkpoints.load_policy(path)
-  cfg = experiment.from_dict(saved).env
+  cfg = checkpoints.read_experiment(path).env
   cfg.curriculum.fixed_level = 1.0
   return mlp, cfg
 
 
+def run_file(path):
+  """The run (or best/) directory whose own file or folder path is, else None: config.json,
+  checkpoints/, best/, metrics.jsonl, the training curve, the lock, the event files."""
+  import fnmatch  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints, logging_tb  # pylint: disable=import-outside-toplevel
+  full = pathlib.Path(path).resolve()
+  owned = (*rundir.RUN_OUTPUTS, checkpoints.UNREADABLE_DIR, rundir.LOCK_FILE)
+  for parent in full.parents:
+    if (parent / checkpoints.CONFIG_FILE).is_file():
+      first = full.relative_to(parent).parts[0]
+      if first in owned or fnmatch.fnmatch(first, logging_tb.EVENT_FILES):
+        return parent
+  return None
+
+
+def check_out(out: pathlib.Path, fmt: str, force: bool) -> None:
+  """ExportError unless out and its sidecar can be written: a file name in an existing
+  directory, no run's own file, and (without --force) no existing file."""
+  if out.is_dir():
+    raise ExportError(f"--out {out} is a directory: name the file to write, for example "
+                      f"{out / ('policy.' + fmt)}")
+  if not out.parent.is_dir():
+    raise ExportError(f"--out {out}: directory {out.parent} does not exist")
+  for path in (out, sidecar_path(out)):
+    run = run_file(path)
+    if run is not None:
+      raise ExportError(f"--out {out}: {path} belongs to run {run} (export never writes a "
+                        "run's own files); choose another name")
+    if path.is_dir():
+      raise ExportError(f"--out {out}: {path} is a directory")
+    if path.exists() and not force:
+      raise ExportError(f"--out {out}: {path} exists (--force writes over it)")
+
+
+def check_steps_fit(cfg, steps: int) -> None:
+  """cli.SizeError unless the check episode's records fit in memory."""
+  from detumble_jax import episodes, replay  # pylint: disable=import-outside-toplevel
+  rp = replay.Replayer(cfg)
+  per_step = (cli.bytes_per_step(lambda t: replay.records(t, rp.model.nq, rp.model.nv))
+              + cli.bytes_per_step(lambda t: episodes.qualitative_inputs(rp, 0, t)))
+  cli.check_memory(f"--check-steps {steps}", float(per_step) * (steps + 1),
+                   f"{per_step} bytes per policy step of the recorded episode")
+
+
 def run(args):
-  """Exports, then checks; returns the lines to print."""
+  """Exports, then checks; returns the lines to print. Every check before the first write."""
+  if args.out:
+    check_out(pathlib.Path(args.out), args.format, args.force)
   mlp, cfg = load_checkpoint(args.checkpoint)
   name = pathlib.Path(args.checkpoint).resolve().name
   out = pathlib.Path(args.out or f"{name}-{mlp.step}.{args.format}")
-  if not out.parent.is_dir():
-    raise ExportError(f"--out {out}: directory {out.parent} does not exist")
+  check_out(out, args.format, args.force)
+  if args.check_steps:
+    check_steps_fit(cfg, args.check_steps)
   side = write_export(mlp, cfg, pathlib.Path(args.checkpoint), args.format, out)
   lines = [f"wrote {out} ({out.stat().st_size / 1e3:.0f} kB) and {side}"]
   if args.check_steps:
@@ -457,30 +582,13 @@ def run(args):
   return lines
 
 
-def _drop_closed_loop_noise(unraisable, default=sys.unraisablehook):
-  """Drops the 'Event loop is closed' errors Orbax's threads raise after a failed restore."""
-  exc = unraisable.exc_value
-  if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
-    return
-  default(unraisable)
-
-
-def _message(e):
-  """One line for an input error: an OSError's reason and file, else the message."""
-  if isinstance(e, OSError) and e.strerror:
-    return f"{e.strerror}: {e.filename}" if e.filename else e.strerror
-  return str(e).splitlines()[0] if str(e) else type(e).__name__
-
-
 def main(argv=None) -> int:
-  """Entry point: one 'error: ...' line and exit code 2 on bad input."""
-  sys.unraisablehook = _drop_closed_loop_noise  # so a corrupt checkpoint is one error line
-  try:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
-    lines = run(args)
-  except (ValueError, OSError) as e:  # the project's input errors are ValueErrors
-    print(f"error: {_message(e)}", file=sys.stderr)
-    return EXIT_BAD_INPUT
+  """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input."""
+  return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
+  lines = run(parse_args(argv))
   print("\n".join(lines))
   return 0
 

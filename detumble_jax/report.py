@@ -12,11 +12,13 @@ import math
 import os
 import pathlib
 import shutil
+import sys
 import tempfile
+from typing import NamedTuple
 
 import numpy as np
 
-from detumble_jax import metrics
+from detumble_jax import metrics, rundir
 
 
 class OutputError(ValueError):
@@ -24,34 +26,75 @@ class OutputError(ValueError):
 
 
 # --- the results directory ------------------------------------------------------------------
-def prepare_out(out, kind):
-  """(final dir, hidden staging dir beside it); refuses a non-empty or unwritable --out."""
+class Claim(NamedTuple):
+  """A results directory being written: out, its hidden staging directory, and the lock
+  beside out (.<name>.lock) that keeps a second command from writing the same out."""
+  out: pathlib.Path
+  staging: pathlib.Path
+  lock: rundir.Lock
+
+
+STAGING = ".{}.partial-"  # the staging directories' prefix, of out's name
+LOCK = ".{}.lock"
+
+
+def prepare_out(out, kind) -> Claim:
+  """The Claim of a new results directory, before any work: refuses a non-empty or
+  unwritable --out, or one that another command is writing (RunDirError, naming it);
+  removes the staging directories that stopped commands left for the same out."""
   stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
   out = pathlib.Path(out) if out else pathlib.Path("runs") / f"eval-{kind}-{stamp}"
   if out.exists() and (not out.is_dir() or any(out.iterdir())):
     raise FileExistsError(f"--out {out} exists and is not empty (results are never overwritten)")
   try:
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    lock = rundir.acquire(out.parent, out.parent / LOCK.format(out.name))
+  except rundir.RunDirError as e:
+    raise rundir.RunDirError(f"--out {out} is being written by another command: {e}") from None
+  except OSError as e:
+    raise OutputError(f"--out {out} is not writable: {e.strerror or e}") from e
+  try:
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):  # written meanwhile
+      raise FileExistsError(f"--out {out} exists and is not empty (results are never overwritten)")
+    sweep_staging(out)
+    staging = pathlib.Path(tempfile.mkdtemp(prefix=STAGING.format(out.name), dir=out.parent))
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(staging, 0o777 & ~umask)  # mkdtemp's 0700 would stay on the results
   except OSError as e:
+    lock.release()
+    if isinstance(e, FileExistsError):
+      raise
     raise OutputError(f"--out {out} is not writable: {e.strerror or e}") from e
-  return out, staging
+  return Claim(out, staging, lock)
+
+
+def sweep_staging(out) -> list:
+  """Removes the staging directories of out left by commands that were stopped (killed):
+  the caller holds out's lock, so none of them is being written. Returns those removed."""
+  stale = sorted(pathlib.Path(out).parent.glob(STAGING.format(pathlib.Path(out).name) + "*"))
+  for path in stale:
+    shutil.rmtree(path, ignore_errors=True)
+    print(f"warning: removed {path}, the staging directory of a stopped command",
+          file=sys.stderr)
+  return stale
+
+
+def abandon(claim: Claim) -> None:
+  """The staging directory removed and the lock released: nothing of the results stays."""
+  shutil.rmtree(claim.staging, ignore_errors=True)
+  claim.lock.release()
 
 
 @contextlib.contextmanager
-def published(staging, out):
-  """Renames the staging directory to out when the block succeeds, removes it otherwise."""
-  done = False
+def published(claim: Claim):
+  """Renames the staging directory to out when the block succeeds, removes it otherwise;
+  releases out's lock either way. Yields the staging directory."""
   try:
-    yield staging
-    os.replace(staging, out)
-    done = True
+    yield claim.staging
+    os.replace(claim.staging, claim.out)
   finally:
-    if not done:
-      shutil.rmtree(staging, ignore_errors=True)
+    abandon(claim)
 
 
 def atomic(path, write):

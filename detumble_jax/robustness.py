@@ -17,7 +17,8 @@ import sys
 
 import numpy as np
 
-from detumble_jax import config as config_lib, episodes, metrics, policy as policy_lib, report
+from detumble_jax import (cli, config as config_lib, episodes, metrics, policy as policy_lib,
+                          report)
 from detumble_jax.metrics import RESIDUALS
 
 POLICIES = policy_lib.KINDS
@@ -175,7 +176,8 @@ def run_condition(cfg, cond, mlp, n, seed, workers, steps=None, bar=None):
 
 def run_suite(cfg, mlp, n, seed, workers, steps=None, suite=SUITE):
   """{condition: {policy kind: summary}} over a suite's conditions (one progress bar)."""
-  with episodes.progress(len(suite) * len(POLICIES) * n, steps or cfg.timing.episode_steps) as bar:
+  total = len(suite) * len(POLICIES) * n
+  with cli.progress(total, steps or cfg.timing.episode_steps) as bar:
     return {c.name: run_condition(cfg, c, mlp, n, seed, workers, steps, bar) for c in suite}
 
 

@@ -15,6 +15,10 @@ import pathlib
 import socket
 
 LOCK_FILE = ".lock"
+# What a run writes into its directory (besides TensorBoard's event files and the lock):
+# a new run that stops before its first checkpoint removes them, and export never writes
+# over them.
+RUN_OUTPUTS = ("config.json", "best", "checkpoints", "metrics.jsonl", "training_curve.png")
 DEFAULT_PARENT = pathlib.Path("runs")
 PROJECT_ROOT = pathlib.Path(__file__).resolve().parent.parent
 SHIPPED_CHECKPOINT = PROJECT_ROOT / "checkpoints" / "paper"  # the shipped policy
@@ -86,7 +90,7 @@ def _read(fd) -> str:
   return os.pread(fd, 4096, 0).decode(errors="replace")
 
 
-def _flock_or_owner_check(fd, path):
+def _flock_or_owner_check(fd, path, file):
   """Takes the flock without waiting; RunDirError naming the owner if another holds it.
 
   Where the file system has no flock (ENOLCK, EOPNOTSUPP), a lock naming a live pid of
@@ -104,34 +108,35 @@ def _flock_or_owner_check(fd, path):
     held = (len(parts) == 2 and parts[0].isdigit() and parts[1] == socket.gethostname()
             and int(parts[0]) != os.getpid() and pid_alive(int(parts[0])))
   if held:
-    raise RunDirError(f"{path} is in use by {describe_owner(_read(fd))} "
-                      f"(it holds {path / LOCK_FILE})")
+    raise RunDirError(f"{path} is in use by {describe_owner(_read(fd))} (it holds {file})")
 
 
 class Lock:
   """A held lock on a directory; `stale_owner` names the gone owner it took over, if any."""
 
-  def __init__(self, path, fd, stale_owner):
+  def __init__(self, path, fd, stale_owner, file=None):
     self.path, self.fd, self.stale_owner = pathlib.Path(path), fd, stale_owner
+    self.file = self.path / LOCK_FILE if file is None else pathlib.Path(file)
 
   def release(self):
     """Removes the lock file (while still holding it) and drops the flock."""
     if self.fd is None:
       return
     with contextlib.suppress(FileNotFoundError):
-      os.unlink(self.path / LOCK_FILE)
+      os.unlink(self.file)
     os.close(self.fd)
     self.fd = None
 
 
-def acquire(path) -> Lock:
-  """The exclusive lock of an existing directory; RunDirError if a live process holds it."""
+def acquire(path, file=None) -> Lock:
+  """The exclusive lock of an existing directory (its lock file: path/LOCK_FILE, or file);
+  RunDirError if a live process holds it."""
   path = pathlib.Path(path)
-  file = path / LOCK_FILE
+  file = path / LOCK_FILE if file is None else pathlib.Path(file)
   while True:
     fd = os.open(file, os.O_RDWR | os.O_CREAT, 0o644)
     try:
-      _flock_or_owner_check(fd, path)
+      _flock_or_owner_check(fd, path, file)
       # the owner before us unlinks the file on release: a lock on that unlinked file
       # would be no lock at all, so take the one now at the path
       if os.fstat(fd).st_ino == os.stat(file).st_ino:
@@ -146,7 +151,16 @@ def acquire(path) -> Lock:
   os.ftruncate(fd, 0)
   os.pwrite(fd, (owner_text() + "\n").encode(), 0)
   os.fsync(fd)
-  return Lock(path, fd, describe_owner(previous) if previous else None)
+  return Lock(path, fd, describe_owner(previous) if previous else None, file)
+
+
+def drop_own_lock(path) -> None:
+  """Removes path's lock file where it names this process: what Lock.release does, for a
+  stop that skips the release (the kernel drops the flock itself when the process ends)."""
+  file = pathlib.Path(path) / LOCK_FILE
+  with contextlib.suppress(OSError):
+    if file.read_text().strip() == owner_text():
+      file.unlink()
 
 
 @contextlib.contextmanager

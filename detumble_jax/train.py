@@ -12,7 +12,6 @@ with the distributed flags (detumble_jax.distributed) over several processes, of
 process 0 alone reads and writes the run directory.
 """
 
-import argparse
 import contextlib
 import dataclasses
 import functools
@@ -25,31 +24,20 @@ import time
 
 from detumble_jax import logging_tb, policy
 
-EXIT_BAD_INPUT = 2
 METRICS_FILE = "metrics.jsonl"
 EVAL_STREAM = 1  # folded into the PPO seed: the evaluations' own key
 # Triton GEMM off: 1.04x (H100) and 1.05x (H200) PPO env steps/s (bench/README.md).
 GPU_XLA_FLAGS = ("--xla_gpu_triton_gemm_any=False",)
 
 
-class UsageError(ValueError):
-  """A bad command line."""
-
-
 class TrainingError(ValueError):
   """A run that cannot go on (its parameters went non-finite)."""
 
 
-class _Parser(argparse.ArgumentParser):
-  """argparse whose errors are one UsageError line instead of usage plus message."""
-
-  def error(self, message):
-    raise UsageError(message)
-
-
 def parse_args(argv):
-  """Command-line arguments; UsageError for bad ones."""
-  p = _Parser(prog="python -m detumble_jax.train", description=__doc__.split("\n")[0])
+  """Command-line arguments; cli.UsageError for bad ones."""
+  from detumble_jax import cli, distributed  # pylint: disable=import-outside-toplevel
+  p = cli.Parser(prog="python -m detumble_jax.train", description=__doc__.split("\n")[0])
   p.add_argument("--exp", default="paper", help="experiment name (experiments.REGISTRY)")
   p.add_argument("--out", default=None, help="run directory (default runs/<exp>-<timestamp>)")
   p.add_argument("--seed", type=int, default=None, help="PPO seed (overrides ppo.seed)")
@@ -66,7 +54,13 @@ def parse_args(argv):
   p.add_argument("--process-id", type=int, default=None, metavar="I",
                  help="several processes: this one's id, 0 to N-1; 0 writes the run "
                       "(default $JAX_PROCESS_ID)")
-  return p.parse_args(argv)
+  p.add_argument("--coordinator-timeout", type=float, default=distributed.CONNECT_TIMEOUT_S,
+                 metavar="S", help="several processes: seconds to wait for every process to "
+                                   "connect to the coordinator (default %(default)g)")
+  args = p.parse_args(argv)
+  if not args.coordinator_timeout > 0:
+    raise cli.UsageError(f"--coordinator-timeout must be > 0, got {args.coordinator_timeout}")
+  return args
 
 
 def set_gpu_xla_flags() -> str:
@@ -500,11 +494,11 @@ def write_configs(run_dir, saved: str) -> None:
 def start(args) -> pathlib.Path:
   """A new run: checked and built completely, then its directory is created and locked.
 
-  Should training fail before its first checkpoint, the directory is left as it was found
-  (removed if this run created it): there is nothing to resume.
+  Should training fail or be interrupted before its first checkpoint, the directory is left
+  as it was found (removed if this run created it): there is nothing to resume.
   """
   from experiments import registry  # pylint: disable=import-outside-toplevel
-  from detumble_jax import experiment, rundir  # pylint: disable=import-outside-toplevel
+  from detumble_jax import cli, experiment, rundir  # pylint: disable=import-outside-toplevel
   try:
     cfg = registry.load(args.exp)
   except KeyError as e:
@@ -516,34 +510,51 @@ def start(args) -> pathlib.Path:
     run_dir = rundir.new_directory(args.out, cfg.name)
   except FileExistsError as e:
     raise FileExistsError(f"{e}; --resume continues a run") from None
-  try:
+  with cli.guard(lambda: kept_note(run_dir, cfg), lambda: abandon(run_dir, created)):
     with rundir.locked(run_dir):
       if not rundir.is_empty(run_dir):  # another process started a run in it meanwhile
         raise FileExistsError(f"directory {run_dir} is not empty (use --resume to continue it)")
-      try:
+      with cli.guard(None, lambda: remove_if_no_checkpoint(run_dir)):
         write_configs(run_dir, saved)
         train_with_brax(cfg, run_dir, 0, cfg.ppo.num_timesteps, None, args.quiet,
                         train_args, eval_env)
-      except BaseException:
-        remove_if_no_checkpoint(run_dir)
-        raise
-  finally:
-    if created and run_dir.is_dir() and not any(run_dir.iterdir()):
-      run_dir.rmdir()
   return run_dir
 
 
-RUN_OUTPUTS = ("config.json", "best", "checkpoints", "metrics.jsonl", "training_curve.png")
+def abandon(run_dir, created: bool) -> None:
+  """After a failed or interrupted start: this process's lock file gone (a forced stop
+  skips its release), and the directory too if this run created it and left it empty."""
+  from detumble_jax import rundir  # pylint: disable=import-outside-toplevel
+  rundir.drop_own_lock(run_dir)
+  if created and run_dir.is_dir() and not any(run_dir.iterdir()):
+    run_dir.rmdir()
+
+
+def kept_note(run_dir, cfg=None) -> str:
+  """What an interrupted run kept, and how to go on from it."""
+  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
+  steps = checkpoints.saved_steps(run_dir) if run_dir.is_dir() else []
+  if steps:
+    total = f" of {cfg.ppo.num_timesteps}" if cfg is not None else ""
+    return (f"{run_dir} keeps its checkpoint at env step {steps[-1]}{total}; continue "
+            f"with: python -m detumble_jax.train --resume {run_dir}")
+  if (run_dir / checkpoints.CONFIG_FILE).is_file():
+    return (f"no checkpoint had been saved; {run_dir} keeps its config: python -m "
+            f"detumble_jax.train --resume {run_dir} starts it from env step 0")
+  where = "was removed" if not run_dir.exists() else "is as it was before"
+  return (f"no checkpoint had been saved, so nothing was kept ({run_dir} {where}); the same "
+          "command starts the run again")
 
 
 def remove_if_no_checkpoint(run_dir) -> None:
   """Removes what a new run wrote into its directory, unless it saved a checkpoint."""
   import shutil  # pylint: disable=import-outside-toplevel
-  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
-  if checkpoints.steps(run_dir):
+  from detumble_jax import checkpoints, rundir  # pylint: disable=import-outside-toplevel
+  if checkpoints.saved_steps(run_dir):
     return
   run_dir = pathlib.Path(run_dir)
-  for path in [run_dir / name for name in RUN_OUTPUTS] + list(run_dir.glob(logging_tb.EVENT_FILES)):
+  outputs = [run_dir / name for name in rundir.RUN_OUTPUTS]
+  for path in outputs + list(run_dir.glob(logging_tb.EVENT_FILES)):
     if path.is_dir():
       shutil.rmtree(path)
     elif path.exists():
@@ -619,28 +630,24 @@ def check_network(tree, cfg) -> None:
 
 
 def resume(args) -> pathlib.Path:
-  """Continues a run from its newest intact checkpoint; all checks before any write."""
-  from detumble_jax import checkpoints, experiment, rundir  # pylint: disable=import-outside-toplevel
+  """Continues a run from its newest intact checkpoint (from env step 0 where it has none:
+  it stopped before its first); all checks before any write."""
+  from detumble_jax import checkpoints, cli, experiment, rundir  # pylint: disable=import-outside-toplevel
   run_dir = pathlib.Path(args.resume)
   refuse_non_run_dir(run_dir)
   checkpoints.read_config(run_dir)  # a clear error for a directory that is no run
-  with rundir.locked(run_dir) as lock:
+  with cli.guard(lambda: kept_note(run_dir), lambda: rundir.drop_own_lock(run_dir)), \
+       rundir.locked(run_dir) as lock:
     if lock.stale_owner:
       print(f"warning: {run_dir} was locked by {lock.stale_owner}, which is gone; "
             "taking it over", file=sys.stderr)
-    cfg = experiment.from_dict(checkpoints.read_config(run_dir))
-    step, tree, meta, passed = checkpoints.latest_intact(run_dir)
-    if "paper_ratio" in meta:
-      raise checkpoints.CheckpointError(
-          f"{run_dir} holds a best/ checkpoint, not a run (resume the run it came from)")
-    done_before, wall_before = meta.get("env_steps"), _float(meta.get("wall_s", 0.0))
-    if not isinstance(done_before, int) or done_before != step:
-      raise checkpoints.CheckpointError(
-          f"checkpoint {run_dir / checkpoints.CKPT_DIR / str(step)} has no valid env_steps")
+    cfg = checkpoints.read_experiment(run_dir)
+    done_before, wall_before, tree, passed = starting_point(run_dir)
     before = cfg.network.to_dict()
     configure(cfg, args)
     refuse_network_change(before, cfg)
-    check_network(tree, cfg)
+    if tree is not None:
+      check_network(tree, cfg)
     remaining = cfg.ppo.num_timesteps - done_before
     if remaining <= 0:
       print(f"run {run_dir} is already complete ({done_before} env steps)")
@@ -652,12 +659,34 @@ def resume(args) -> pathlib.Path:
         checkpoints.set_aside(run_dir, s)
       skipped = ", ".join(f"{s} ({why})" for s, why in passed)
       print(f"warning: {run_dir}: checkpoint {skipped} passed over, moved to "
-            f"{checkpoints.UNREADABLE_DIR}/; resuming from env step {step}", file=sys.stderr)
+            f"{checkpoints.UNREADABLE_DIR}/; resuming from env step {done_before}",
+            file=sys.stderr)
+    if tree is None:
+      print(f"warning: {run_dir} has no checkpoint (its run stopped before the first); "
+            "starting it from env step 0", file=sys.stderr)
     write_configs(run_dir, saved)
     trim_metrics(run_dir, done_before)
     train_with_brax(cfg, run_dir, done_before, remaining, tree, args.quiet, train_args,
-                    eval_env, wall_before if math.isfinite(wall_before) else 0.0)
+                    eval_env, wall_before)
   return run_dir
+
+
+def starting_point(run_dir) -> tuple:
+  """(env steps done, wall s, params tree, checkpoints passed over) of the newest intact
+  checkpoint; (0, 0.0, None, []) for a run without any (stopped before its first).
+  CheckpointError for checkpoints that are all unreadable or not a run's."""
+  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
+  if not checkpoints.steps(run_dir):
+    return 0, 0.0, None, []
+  step, tree, meta, passed = checkpoints.latest_intact(run_dir)
+  if "paper_ratio" in meta:
+    raise checkpoints.CheckpointError(
+        f"{run_dir} holds a best/ checkpoint, not a run (resume the run it came from)")
+  done_before, wall_before = meta.get("env_steps"), _float(meta.get("wall_s", 0.0))
+  if not isinstance(done_before, int) or done_before != step:
+    raise checkpoints.CheckpointError(
+        f"checkpoint {run_dir / checkpoints.CKPT_DIR / str(step)} has no valid env_steps")
+  return done_before, wall_before if math.isfinite(wall_before) else 0.0, tree, passed
 
 
 def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet, train_args, eval_env,
@@ -700,45 +729,39 @@ def train_with_brax(cfg, run_dir, done_before, remaining, restore, quiet, train_
 
 
 def main(argv=None) -> int:
-  """Entry point: one clear error line and exit code 2 on bad input or a failed run."""
+  """Entry point (cli.run_main): one line and exit code 2 on bad input or a failed run; one
+  line on an interrupt, saying what the run kept and how to go on.
+
+  A process that fails while the others train ends at once: they wait in collectives that
+  it will never join, and a normal exit would wait for them in jax.distributed's shutdown
+  barrier.
+  """
   set_gpu_xla_flags()
-  from detumble_jax import checkpoints, distributed, experiment, model, rundir  # pylint: disable=import-outside-toplevel
+  from detumble_jax import cli, distributed  # pylint: disable=import-outside-toplevel
+  return cli.run_main(_main, argv, exit_now=distributed.training_began)
+
+
+def _main(argv) -> int:
+  """The command: the distributed setup, then the run."""
+  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
+  args = parse_args(argv)
+  settings = distributed.settings(args.coordinator, args.num_processes, args.process_id)
+  if settings is not None:
+    distributed.initialize(settings, args.coordinator_timeout)  # before any JAX backend
   try:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
-    settings = distributed.settings(args.coordinator, args.num_processes, args.process_id)
-    if settings is not None:
-      distributed.initialize(settings)  # before anything starts a JAX backend
     run_dir = run(args)
   except distributed.Stop as e:
     if e.refused:
-      print(f"error: {distributed.describe()}: process 0 refused the run (its error line says "
-            "why)", file=sys.stderr)
-      return EXIT_BAD_INPUT
+      raise distributed.DistributedError(
+          f"{distributed.describe()}: process 0 refused the run (its error line says why)"
+      ) from None
     print(f"{distributed.describe()}: nothing to train (process 0 found the run complete)")
     return 0
-  except (UsageError, TrainingError, experiment.ConfigError, checkpoints.CheckpointError,
-          model.SceneError, rundir.RunDirError, distributed.DistributedError, FileExistsError,
-          PermissionError) as e:
-    return failed(f"error: {e}")
-  except OSError as e:
-    return failed(f"error: {e.strerror or e}: {getattr(e, 'filename', '')}")
   if run_dir is None:
     print(f"{distributed.describe()}: trained; process 0 wrote the run")
   else:
     print(f"run directory: {run_dir}")
   return 0
-
-
-def failed(line: str) -> int:
-  """Prints the error line; EXIT_BAD_INPUT. A process that fails while the others train
-  ends at once: they wait in collectives that it will never join, and a normal exit would
-  wait for them in jax.distributed's shutdown barrier."""
-  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
-  print(line, file=sys.stderr, flush=True)
-  if distributed.training_began():
-    sys.stdout.flush()
-    os._exit(EXIT_BAD_INPUT)  # pylint: disable=protected-access
-  return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ Needs a display: without one (no DISPLAY or WAYLAND_DISPLAY), or when the viewer
 open, one 'error:' line and exit code 2; eval --video renders an MP4 headless instead.
 """
 
-import argparse
 import math
 import os
 import queue
@@ -21,7 +20,9 @@ import threading
 import time
 import warnings
 
-EXIT_BAD_INPUT = 2
+from detumble_jax import cli
+
+EXIT_BAD_INPUT = cli.EXIT_BAD_INPUT
 LAUNCH_TIMEOUT_S = 30.0  # the viewer's window normally opens in about a second
 PAUSE_S = 1.0  # between episodes: the final state stays on screen
 
@@ -34,17 +35,10 @@ class ViewerClosed(Exception):
   """The user closed the viewer window."""
 
 
-class _Parser(argparse.ArgumentParser):
-  """argparse whose errors are one ViewError line instead of usage plus message."""
-
-  def error(self, message):
-    raise ViewError(message)
-
-
 def parse_args(argv):
   """Command-line arguments, checked."""
   from detumble_jax import policy as policy_lib  # pylint: disable=import-outside-toplevel
-  p = _Parser(prog="python -m detumble_jax.view", description=__doc__.split("\n")[0])
+  p = cli.Parser(prog="python -m detumble_jax.view", description=__doc__.split("\n")[0])
   p.add_argument("--checkpoint", default=None,
                  help="run directory (config.json + checkpoints/); default checkpoints/paper")
   p.add_argument("--policy", default="ppo", choices=policy_lib.KINDS)
@@ -191,19 +185,24 @@ def prepare(args):
   mlp = checkpoints.load_policy(ckpt) if args.policy == "ppo" else None
   rp = replay.Replayer(cfg)
   pol = policy_lib.make_policy(args.policy, config_dict.FrozenConfigDict(cfg), rp.model, mlp)
-  return rp, pol, args.steps or cfg.timing.episode_steps
+  steps = args.steps or cfg.timing.episode_steps
+  per_step = cli.bytes_per_step(lambda t: replay.records(t, rp.model.nq, rp.model.nv))
+  cli.check_memory(f"--steps {steps}", float(per_step) * (steps + 1),
+                   f"{per_step} bytes per policy step of an episode's records")
+  return rp, pol, steps
 
 
 def main(argv=None) -> int:
-  """Entry point: one 'error: ...' line and exit code 2 on bad input or without a display."""
-  try:
-    args = parse_args(sys.argv[1:] if argv is None else argv)
-    check_display()  # before loading anything
-    rp, pol, steps = prepare(args)
-    handle = open_viewer(rp.model, rp.data)
-  except (ValueError, OSError) as e:  # the project's input errors are ValueErrors
-    print(f"error: {e}", file=sys.stderr)
-    return EXIT_BAD_INPUT
+  """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input or
+  without a display."""
+  return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
+  args = parse_args(argv)
+  check_display()  # before loading anything
+  rp, pol, steps = prepare(args)
+  handle = open_viewer(rp.model, rp.data)
   try:
     aim_camera(handle, rp.model, rp.data)
     done = replay_live(rp, pol, handle, args, steps)

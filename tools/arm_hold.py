@@ -19,9 +19,8 @@ import sys
 
 import numpy as np
 
-from detumble_jax import checkpoints, control, episodes, eval as eval_lib, metrics, observe
-from detumble_jax import rewards, rundir
-from detumble_jax import policy as policy_lib
+from detumble_jax import checkpoints, cli, control, episodes, eval as eval_lib, metrics
+from detumble_jax import observe, rewards, rundir
 
 
 def with_arms_zeroed(policy, from_step):
@@ -93,8 +92,13 @@ def episode_means(engine, make_policy, episodes_, seed):
 
 
 def main(argv=None) -> int:
+  """Entry point (cli.run_main): one 'arm_hold: error: ...' line and exit code 2 on bad input."""
+  return cli.run_main(_main, argv, prefix="arm_hold: ")
+
+
+def _main(argv) -> int:
   """Prints (and with --out writes) residuals and returns of the policy and each arm hold."""
-  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  p = cli.Parser(prog="python -m tools.arm_hold", description=__doc__.splitlines()[0])
   p.add_argument("--checkpoint", help=f"run directory; default {eval_lib.DEFAULT_CHECKPOINT}")
   p.add_argument("--episodes", type=int, default=50)
   p.add_argument("--hold-after", type=float, nargs="+", default=[5.0, 10.0], help="s")
@@ -104,15 +108,12 @@ def main(argv=None) -> int:
   p.add_argument("--out", help="JSON file to write (must not exist)")
   a = p.parse_args(argv)
   if a.out and pathlib.Path(a.out).exists():
-    return _fail(f"{a.out} exists; give a new path")
+    raise cli.UsageError(f"{a.out} exists; give a new path")
   if a.episodes < 1 or a.workers < 1:
-    return _fail("--episodes and --workers must be at least 1")
-  try:
-    args = argparse.Namespace(checkpoint=a.checkpoint, policy="ppo")
-    cfg, ckpt, _ = eval_lib.load_env_config(args)
-    policy = checkpoints.load_policy(ckpt)
-  except (checkpoints.CheckpointError, policy_lib.PolicyError, eval_lib.EvalError) as e:
-    return _fail(str(e))
+    raise cli.UsageError("--episodes and --workers must be at least 1")
+  args = argparse.Namespace(checkpoint=a.checkpoint, policy="ppo")
+  cfg, ckpt, _ = eval_lib.load_env_config(args)
+  policy = checkpoints.load_policy(ckpt)
   with episodes.Engine(cfg, a.workers) as engine:
     rows = {"policy": episode_means(engine, lambda: policy, a.episodes, a.seed)}
     for t in a.hold_after:
@@ -131,11 +132,6 @@ def main(argv=None) -> int:
          "means": rows,
          "prev_action_loop_first_episode_end": loop}, indent=1))
   return 0
-
-
-def _fail(message) -> int:
-  print(f"arm_hold: error: {message}", file=sys.stderr)
-  return 2
 
 
 if __name__ == "__main__":

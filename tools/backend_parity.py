@@ -9,13 +9,14 @@ wrench off (nothing external acts: it should stay constant), and the largest rew
 collision-count differences. A check for a GPU, where CI cannot run it.
 """
 
-import argparse
 import datetime
 import json
 import pathlib
 import sys
 
 import numpy as np
+
+from detumble_jax import cli
 
 ACTION_SCALE = 0.3  # random actions in [-0.3, 0.3]: arm motion, moderate wrench
 
@@ -106,8 +107,13 @@ def parity(impl: str, steps: int, num_envs: int, wrench: bool) -> dict:
 
 
 def main(argv=None) -> int:
+  """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input."""
+  return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
   """Runs the parity check of each implementation and writes the JSON."""
-  p = argparse.ArgumentParser(prog="python -m tools.backend_parity", description=__doc__.split("\n")[0])
+  p = cli.Parser(prog="python -m tools.backend_parity", description=__doc__.split("\n")[0])
   p.add_argument("--impl", nargs="*", default=["jax", "warp"])
   p.add_argument("--steps", type=int, default=300, help="policy steps (4 physics steps each)")
   p.add_argument("--envs", type=int, default=64)

@@ -6,7 +6,6 @@ Each MJX implementation (env.solver.impl) is measured in the same process, one a
 other. Writes bench/<device>-<date>.json with the device, commit, date and every figure.
 """
 
-import argparse
 import datetime
 import json
 import os
@@ -14,6 +13,8 @@ import pathlib
 import subprocess
 import sys
 import time
+
+from detumble_jax import cli
 
 
 def commit() -> str:
@@ -119,8 +120,13 @@ def bench_episode_logging(cfg, repeats: int = 20) -> dict:
 
 
 def main(argv=None) -> int:
+  """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input."""
+  return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
   """Runs the benchmark and writes its JSON."""
-  p = argparse.ArgumentParser(prog="python -m tools.bench")
+  p = cli.Parser(prog="python -m tools.bench")
   p.add_argument("--impl", nargs="*", default=None,
                  help="MJX implementations (solver.impl); default warp and jax where Warp "
                       "runs (a CUDA GPU with warp-lang), else jax")

@@ -24,7 +24,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
   os.environ.setdefault(_var, "1")  # as eval sets them: the cores go to the physics threads
 
 # pylint: disable=wrong-import-position
-import argparse
 import datetime
 import json
 import pathlib
@@ -36,6 +35,7 @@ import time
 
 import numpy as np
 
+from detumble_jax import cli
 from detumble_jax.rundir import PROJECT_ROOT as ROOT, SHIPPED_CHECKPOINT as SHIPPED
 from tools.bench import commit
 
@@ -60,8 +60,8 @@ def device_name() -> str:
 
 def shipped():
   """The shipped policy's env config at level 1 and its policy."""
-  from detumble_jax import checkpoints, experiment  # pylint: disable=import-outside-toplevel
-  cfg = experiment.from_dict(checkpoints.read_config(SHIPPED)).env
+  from detumble_jax import checkpoints  # pylint: disable=import-outside-toplevel
+  cfg = checkpoints.read_experiment(SHIPPED).env
   cfg.curriculum.fixed_level = 1.0
   return cfg, checkpoints.load_policy(SHIPPED)
 
@@ -153,8 +153,13 @@ def timed_command(args):
 
 
 def main(argv=None) -> int:
+  """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input."""
+  return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
   """Runs the benchmark and writes its JSON."""
-  p = argparse.ArgumentParser(prog="python -m tools.bench_replay")
+  p = cli.Parser(prog="python -m tools.bench_replay")
   p.add_argument("--episodes", type=int, default=256, help="episodes of the engine (one block)")
   p.add_argument("--ref-episodes", type=int, default=32, help="episodes of run_episode")
   p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="physics threads")

@@ -13,6 +13,8 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from detumble_jax import cli
+
 XML_PATH = Path(__file__).resolve().parents[1] / "scenes" / "dual_gen3_satellite.xml"
 
 # ----------------------------------------------------------------------------------------------------------
@@ -457,8 +459,14 @@ def verify(xml: str) -> bool:
     return bool(ok)
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input."""
+    return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
     """Regenerate the XML file and verify it; non-zero exit on failure."""
+    cli.Parser(prog="python tools/build_scene.py", description=__doc__.split("\n")[0]).parse_args(argv)
     xml = build_xml()
     if not verify(xml):
         print("FAILED: keyframe checks did not pass; XML not written")

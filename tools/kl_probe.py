@@ -16,7 +16,7 @@ import json
 import pathlib
 import sys
 
-from detumble_jax import checkpoints, eval as eval_lib, experiment, rundir, train
+from detumble_jax import checkpoints, cli, eval as eval_lib, rundir, train
 
 
 def parse_variant(text):
@@ -54,8 +54,13 @@ def kl_rows(cfg, restore, num_envs, iterations, minibatches, lr):
 
 
 def main(argv=None) -> int:
+  """Entry point (cli.run_main): one 'kl_probe: error: ...' line and exit code 2 on bad input."""
+  return cli.run_main(_main, argv, prefix="kl_probe: ")
+
+
+def _main(argv) -> int:
   """Prints (and with --out writes) the KL per iteration of each variant."""
-  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  p = cli.Parser(prog="python -m tools.kl_probe", description=__doc__.splitlines()[0])
   p.add_argument("--checkpoint", help=f"run directory; default {eval_lib.DEFAULT_CHECKPOINT}")
   p.add_argument("--envs", type=int, default=256)
   p.add_argument("--iterations", type=int, default=3)
@@ -64,22 +69,19 @@ def main(argv=None) -> int:
   p.add_argument("--out", help="JSON file to write (must not exist)")
   a = p.parse_args(argv)
   if a.out and pathlib.Path(a.out).exists():
-    return _fail(f"{a.out} exists; give a new path")
+    raise cli.UsageError(f"{a.out} exists; give a new path")
   if a.envs < 1 or a.iterations < 1:
-    return _fail("--envs and --iterations must be at least 1")
+    raise cli.UsageError("--envs and --iterations must be at least 1")
   for mb, _ in a.variant:  # checked before any variant trains, so none is lost to a later one
     if a.envs % mb:
-      return _fail(f"--envs {a.envs} is not a multiple of {mb} minibatches")
+      raise cli.UsageError(f"--envs {a.envs} is not a multiple of {mb} minibatches")
   run_dir = pathlib.Path(a.checkpoint) if a.checkpoint else eval_lib.DEFAULT_CHECKPOINT
-  try:
-    cfg = experiment.from_dict(checkpoints.read_config(run_dir))
-    _, tree, _ = checkpoints.latest(run_dir)
-    restore = checkpoints.tree_to_params(tree)
-    results = [{"minibatches": mb, "learning_rate": lr,
-                "rows": kl_rows(cfg, restore, a.envs, a.iterations, mb, lr)}
-               for mb, lr in a.variant]
-  except checkpoints.CheckpointError as e:
-    return _fail(str(e))
+  cfg = checkpoints.read_experiment(run_dir)
+  _, tree, _ = checkpoints.latest(run_dir)
+  restore = checkpoints.tree_to_params(tree)
+  results = [{"minibatches": mb, "learning_rate": lr,
+              "rows": kl_rows(cfg, restore, a.envs, a.iterations, mb, lr)}
+             for mb, lr in a.variant]
   for r in results:
     kl = "  ".join(f"{row.get('training/kl_mean', float('nan')):.4f}" for row in r["rows"])
     print(f"minibatches {r['minibatches']:3d}  lr {r['learning_rate']:.0e}  kl_mean {kl}")
@@ -89,11 +91,6 @@ def main(argv=None) -> int:
          "iterations": a.iterations,
          "variants": results}, indent=1))
   return 0
-
-
-def _fail(message) -> int:
-  print(f"kl_probe: error: {message}", file=sys.stderr)
-  return 2
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ import argparse
 import pathlib
 import sys
 
-from detumble_jax import checkpoints, episodes, eval as eval_lib, replay, video
+from detumble_jax import checkpoints, cli, episodes, eval as eval_lib, replay, video
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OUT = ROOT / "results" / "media" / "qualitative.mp4"
@@ -28,7 +28,7 @@ WEBP_SCALE = 2  # half the width and height
 
 def parse_args(argv):
   """Command-line arguments."""
-  p = argparse.ArgumentParser(prog="python -m tools.make_media", description=__doc__.split("\n")[0])
+  p = cli.Parser(prog="python -m tools.make_media", description=__doc__.split("\n")[0])
   p.add_argument("--checkpoint", default=str(eval_lib.DEFAULT_CHECKPOINT))
   p.add_argument("--seconds", type=float, default=5.0, help="episode time shown (s)")
   p.add_argument("--speed", type=int, default=1, help="times real time (every k-th step)")
@@ -65,8 +65,13 @@ def webp_from_mp4(mp4, webp, seconds, fps):
 
 
 def main(argv=None) -> int:
+  """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input."""
+  return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
   """Replays the qualitative episode and writes the video."""
-  args = parse_args(sys.argv[1:] if argv is None else argv)
+  args = parse_args(argv)
   load = argparse.Namespace(checkpoint=args.checkpoint, policy="ppo")
   cfg, ckpt, _ = eval_lib.load_env_config(load)
   mlp = checkpoints.load_policy(ckpt)
@@ -76,12 +81,8 @@ def main(argv=None) -> int:
   ep = replay.run_episode(rp, draw, mlp, noise, steps, flight)
   out = pathlib.Path(args.out)
   out.parent.mkdir(parents=True, exist_ok=True)
-  try:
-    video.render_video(rp, ep, out, t_end=args.seconds, speed=args.speed,
-                       caption=caption(args, mlp))
-  except video.VideoError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
+  video.render_video(rp, ep, out, t_end=args.seconds, speed=args.speed,
+                     caption=caption(args, mlp))
   print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
   if args.webp:
     webp_from_mp4(out, args.webp, args.webp_seconds, round(1.0 / rp.policy_dt))  # the MP4's rate

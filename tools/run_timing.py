@@ -16,7 +16,6 @@ process's start) and prints, with the JSON it writes to --out:
                            the curve).
 """
 
-import argparse
 import json
 import math
 import pathlib
@@ -24,7 +23,7 @@ import sys
 
 import numpy as np
 
-from detumble_jax import metrics
+from detumble_jax import cli, metrics
 
 
 def eval_rows(path) -> list:
@@ -66,8 +65,17 @@ def timing(rows) -> dict:
   }
 
 
+class TimingError(ValueError):
+  """A metrics.jsonl that gives no timing figures."""
+
+
 def main(argv=None) -> int:
-  ap = argparse.ArgumentParser(prog="python -m tools.run_timing", description=__doc__.split("\n")[0])
+  """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input."""
+  return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
+  ap = cli.Parser(prog="python -m tools.run_timing", description=__doc__.split("\n")[0])
   ap.add_argument("run_dir", type=pathlib.Path)
   ap.add_argument("--out", type=pathlib.Path, help="JSON file to write the figures to")
   args = ap.parse_args(argv)
@@ -75,8 +83,7 @@ def main(argv=None) -> int:
   try:
     figures = timing(eval_rows(path))
   except (OSError, ValueError, KeyError) as e:
-    print(f"error: {path}: {e}", file=sys.stderr)
-    return 2
+    raise TimingError(f"{path}: {cli.message(e)}") from e
   figures = {"run_dir": str(args.run_dir), **figures}
   for k, v in figures.items():
     if k != "paper_ratio_each_eval":

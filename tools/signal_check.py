@@ -5,12 +5,12 @@ trains it (Brax PPO, no checkpoints or evaluations) and prints the trained and s
 policies' returns against the zero action's on the same replayed episodes (C MuJoCo).
 """
 
-import argparse
 import pickle
 import sys
 
 import numpy as np
 
+from detumble_jax import cli
 from experiments import signal
 
 EPISODES = 64  # replayed episodes of the comparison, the protocol's draws 0..63 (seed 0)
@@ -59,8 +59,13 @@ def gains(cfg, trees) -> dict:
 
 
 def main(argv=None) -> int:
+  """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input."""
+  return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
   """Trains `signal`, optionally pickles the params, prints the gains over the zero action."""
-  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  p = cli.Parser(description=__doc__.splitlines()[0])
   p.add_argument("--seed", type=int, default=0, help="PPO seed")
   p.add_argument("--params", help="pickle [(env_steps, params tree)] here, then stop")
   args = p.parse_args(argv)

@@ -4,6 +4,7 @@ Orbax writes each step into a temporary directory and renames it when complete, 
 run killed mid-write leaves no step that `latest_step` would pick.
 """
 
+import contextlib
 import json
 import os
 import pathlib
@@ -70,11 +71,62 @@ def manager(run_dir, keep: int = 3) -> ocp.CheckpointManager:
 
 
 def save(mngr: ocp.CheckpointManager, step: int, params, meta: dict) -> None:
-  """Saves one checkpoint and waits until it is complete on disk."""
-  mngr.save(step, args=ocp.args.Composite(
-      params=ocp.args.StandardSave(params_to_tree(params)),
-      meta=ocp.args.JsonSave(meta)))
-  mngr.wait_until_finished()
+  """Saves one checkpoint and waits until it is complete on disk.
+
+  CheckpointError (one line: the reason, such as a full disk) where it cannot be written;
+  Orbax's threads' own error logs (a traceback per thread) are held back then, and shown
+  where the save succeeds after all."""
+  with _held_logs() as held:
+    try:
+      mngr.save(step, args=ocp.args.Composite(
+          params=ocp.args.StandardSave(params_to_tree(params)),
+          meta=ocp.args.JsonSave(meta)))
+      mngr.wait_until_finished()
+    except Exception as e:  # orbax and tensorstore raise many types for a failed write
+      held.clear()
+      raise CheckpointError(f"checkpoint {step} not saved in {mngr.directory}: "
+                            f"{write_failure(e)}; the checkpoints saved before it are "
+                            "intact") from e
+
+
+def write_failure(e: BaseException) -> str:
+  """The reason of a failed write in words: the OS error that tensorstore names by its code
+  (a full disk: 'No space left on device'), else the error's first line."""
+  import errno  # pylint: disable=import-outside-toplevel
+  import re  # pylint: disable=import-outside-toplevel
+  for exc in (e, e.__cause__, e.__context__):
+    if isinstance(exc, OSError) and exc.errno:
+      return os.strerror(exc.errno)
+    code = re.search(r"os_error_code='?(\d+)", str(exc)) if exc is not None else None
+    if code and int(code.group(1)) in errno.errorcode:
+      return os.strerror(int(code.group(1)))
+  text = str(e).strip()
+  return f"{type(e).__name__}: {text.splitlines()[0][:200]}" if text else type(e).__name__
+
+
+@contextlib.contextmanager
+def _held_logs():
+  """Within: the absl logger's records (Orbax's threads log each failure with a traceback)
+  are held in the yielded list instead of printed; those still held at the end are
+  printed then."""
+  import logging  # pylint: disable=import-outside-toplevel
+  held = []
+
+  class Hold(logging.Filter):
+
+    def filter(self, record):
+      held.append(record)
+      return False
+
+  logger = logging.getLogger("absl")
+  hold = Hold()
+  logger.addFilter(hold)
+  try:
+    yield held
+  finally:
+    logger.removeFilter(hold)
+    for record in held:
+      logger.handle(record)
 
 
 def latest(run_dir):

@@ -279,8 +279,8 @@ _active = []  # the outermost run_main's _Signals (None off the main thread)
 def run_main(body, argv=None, prefix="", exit_now=None) -> int:
   """body(argv) -> exit code under the rule of the module docstring.
 
-  argv None: sys.argv[1:]. prefix: before 'error:' (a tool's name). exit_now(): whether to
-  end the process at once after the line (os._exit: other processes wait in collectives
+  argv None: sys.argv[1:]. prefix: before 'error:' (a tool's name). exit_now(code): whether
+  to end the process at once after the line (os._exit: other processes wait in collectives
   that this one will never join, and a normal exit would wait for them).
   """
   argv = sys.argv[1:] if argv is None else list(argv)
@@ -300,7 +300,7 @@ def run_main(body, argv=None, prefix="", exit_now=None) -> int:
           signals.close()
   if line is not None:
     print(line, file=sys.stderr, flush=True)
-    if exit_now is not None and exit_now():
+    if exit_now is not None and exit_now(code):
       sys.stdout.flush()
       os._exit(code)  # pylint: disable=protected-access
   return code

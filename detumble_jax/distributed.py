@@ -262,6 +262,17 @@ def training_began() -> bool:
   return _word == [TRAIN]
 
 
+def ends_at_once(code: int) -> bool:
+  """Whether a process that ends with this exit code after its error or interrupt line
+  must end at once (os._exit): once training began, the others wait in collectives that it
+  will never join; after an interrupt, a normal exit would wait in jax.distributed's
+  shutdown barrier for processes that are not stopping."""
+  if training_began():
+    return True
+  interrupted = code > 128
+  return interrupted and "jax" in sys.modules and sys.modules["jax"].distributed.is_initialized()
+
+
 def _send(header: dict, tree) -> None:
   """Two broadcasts: the header as JSON (with the tree's key paths), the leaves as npz."""
   _word.append(header["word"])

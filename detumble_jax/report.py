@@ -98,10 +98,16 @@ def published(claim: Claim):
 
 
 def atomic(path, write):
-  """write(tmp) then os.replace(tmp, path): the file is complete or absent."""
+  """write(tmp) then os.replace(tmp, path): the file is complete or absent. An OSError that
+  names no file (a write into an open file: a full disk) names path."""
   tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-  write(tmp)
-  os.replace(tmp, path)
+  try:
+    write(tmp)
+    os.replace(tmp, path)
+  except OSError as e:
+    if e.filename is None and e.errno:
+      raise OSError(e.errno, os.strerror(e.errno), str(path)) from e
+    raise
 
 
 def write_npz(path, arrays):

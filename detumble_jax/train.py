@@ -738,7 +738,7 @@ def main(argv=None) -> int:
   """
   set_gpu_xla_flags()
   from detumble_jax import cli, distributed  # pylint: disable=import-outside-toplevel
-  return cli.run_main(_main, argv, exit_now=distributed.training_began)
+  return cli.run_main(_main, argv, exit_now=distributed.ends_at_once)
 
 
 def _main(argv) -> int:

@@ -18,7 +18,6 @@ fd (signal.set_wakeup_fd) as it arrives; where the command has not stopped GRACE
 cleanups itself, prints the line and ends the process (os._exit).
 """
 
-import _thread
 import argparse
 import contextlib
 import math
@@ -248,8 +247,10 @@ class _Signals:
                                            and now - self.poked > GRACE_S):
       self.force(signum)
     elif self.handled >= self.poked:
+      # a real signal, to the main thread: it ends a wait in a system call (time.sleep), where
+      # _thread.interrupt_main would only be seen after it
       self.poked, self.pokes = now, self.pokes + 1
-      _thread.interrupt_main(signum)
+      signal.pthread_kill(threading.main_thread().ident, signum)
 
   def force(self, signum):
     """Stops the command from this thread: the guards' cleanups, the line, os._exit.
@@ -360,8 +361,8 @@ def bytes_per_step(make) -> int:
 
 
 def gigabytes(n: float) -> str:
-  """'22.8 GB'."""
-  return f"{n / 1e9:.3g} GB" if n >= 1e8 else f"{n / 1e6:.3g} MB"
+  """'22.8 GB', '1,203.5 GB', '65.2 MB'."""
+  return f"{n / 1e9:,.1f} GB" if n >= 1e8 else f"{n / 1e6:,.1f} MB"
 
 
 def check_memory(what: str, needed: float, detail: str = "") -> None:

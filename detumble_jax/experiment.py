@@ -240,8 +240,8 @@ def migrate_groups(saved_env: dict, env: config_dict.ConfigDict, source: str) ->
         f"{source} has no env.{refused[0]} group: a saved config keeps every group it ran "
         "with (today's defaults need not be what it ran with); restore the group")
   if missing:
-    line = (f"note: {source} was saved before env.{', env.'.join(missing)} existed: migrated "
-            f"to what it ran with, {'; '.join(LEGACY_GROUPS[g] for g in missing)}")
+    line = (f"note: {source} predates env.{', env.'.join(missing)}: migrated to what it ran "
+            f"with, {'; '.join(LEGACY_GROUPS[g] for g in missing)}")
     if line not in _noted:
       _noted.add(line)
       print(line, file=sys.stderr, flush=True)

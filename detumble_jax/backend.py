@@ -14,6 +14,17 @@ class BackendError(ValueError):
   """The requested implementation cannot run here."""
 
 
+def start() -> list:
+  """JAX's devices, its backend started now; BackendError (one line) where it cannot start
+  (JAX_PLATFORMS naming a platform that this machine lacks)."""
+  import jax  # pylint: disable=import-outside-toplevel
+  try:
+    return jax.devices()
+  except RuntimeError as e:  # jax raises RuntimeError for a backend that does not start
+    first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+    raise BackendError(f"JAX cannot start its backend: {first}") from None
+
+
 def warp_installed() -> bool:
   """True if the warp-lang package can be imported."""
   return importlib.util.find_spec("warp") is not None

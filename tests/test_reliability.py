@@ -485,6 +485,17 @@ def test_a_config_that_is_not_text_is_one_line(run_copy, capsys):
   assert "is not UTF-8 text" in only_line(capsys.readouterr().err, "error: ")
 
 
+def test_a_platform_that_cannot_start_is_one_line(tmp_path):
+  """Case 6.8: JAX_PLATFORMS naming a platform this machine lacks gave a RuntimeError
+  traceback from jax in train."""
+  proc = subprocess.run([sys.executable, "-m", "detumble_jax.train", "--exp", "smoke", "--out",
+                         str(tmp_path / "run")], cwd=ROOT, env={**env(), "JAX_PLATFORMS": "tpu"},
+                        capture_output=True, text=True, timeout=PROMPT_S, check=False)
+  assert proc.returncode == 2
+  assert "Unable to initialize backend 'tpu'" in only_line(proc.stderr, "error: JAX cannot start")
+  assert not (tmp_path / "run").exists()
+
+
 def test_the_rule_is_one_mechanism_every_entry_point_runs_under(monkeypatch):
   """The rule is enforced by cli.run_main alone: every command's main() runs under it."""
   import importlib  # pylint: disable=import-outside-toplevel

@@ -77,6 +77,10 @@ FLIGHT_ACTUATION = dict(
 )
 
 
+class ConfigValueError(ValueError):
+  """An env config key or value that check_kinds or validate refuses."""
+
+
 def default_config() -> config_dict.ConfigDict:
   """Returns a fresh config holding the paper's values as defaults."""
   c = config_dict.ConfigDict()
@@ -261,14 +265,14 @@ def leaves(node, prefix: str = "") -> dict:
 
 
 def check_kinds(values: dict, kinds: dict, prefix: str = "") -> None:
-  """ValueError naming the first key of `values` (dotted) that `kinds` lacks or whose
+  """ConfigValueError naming the first key of `values` (dotted) that `kinds` lacks or whose
   value is not of its kind; values and kinds are {dotted key: ...} without the prefix."""
   for key, value in values.items():
     if key not in kinds:
-      raise ValueError(f"unknown config key {prefix}{key}")
+      raise ConfigValueError(f"unknown config key {prefix}{key}")
     if not is_kind(value, kinds[key]):
       expected = kinds[key].rstrip("?")
-      raise ValueError(f"bad value for {prefix}{key}: {value!r} (expected {expected})")
+      raise ConfigValueError(f"bad value for {prefix}{key}: {value!r} (expected {expected})")
 
 
 def non_finite(values: dict):
@@ -286,16 +290,16 @@ def env_kinds() -> dict:
 
 
 def validate(c: config_dict.ConfigDict) -> None:
-  """Raises ValueError naming the first unknown key, wrongly typed, non-finite or
+  """Raises ConfigValueError naming the first unknown key, wrongly typed, non-finite or
   out-of-range value."""
   values = leaves(c)
   check_kinds(values, env_kinds())
   missing = sorted(set(env_kinds()) - set(values))
   if missing:
-    raise ValueError(f"config has no {missing[0]}")
+    raise ConfigValueError(f"config has no {missing[0]}")
   bad = non_finite(values)
   if bad is not None:
-    raise ValueError(f"config value not finite: {bad} = {values[bad]!r}")
+    raise ConfigValueError(f"config value not finite: {bad} = {values[bad]!r}")
   checks = [
       ("timing.physics_dt", c.timing.physics_dt > 0),
       ("timing.substeps", c.timing.substeps >= 1),
@@ -351,7 +355,7 @@ def validate(c: config_dict.ConfigDict) -> None:
   ]
   for name, ok in checks:
     if not ok:
-      raise ValueError(f"config value out of range: {name} = {lookup(c, name)!r}")
+      raise ConfigValueError(f"config value out of range: {name} = {lookup(c, name)!r}")
 
 
 def lookup(node, dotted: str):

@@ -93,7 +93,7 @@ def parse_args(argv):
   if args.conditions and args.suite == "protocol":
     raise EvalError("--conditions needs --suite robustness or flight")
   if args.conditions:
-    robustness.chosen(robustness.SUITES[args.suite], args.conditions)  # ValueError: one line
+    robustness.chosen(robustness.SUITES[args.suite], args.conditions)  # SuiteError: one line
   return args
 
 

@@ -131,12 +131,16 @@ FLIGHT_SUITE = (
 SUITES = {"robustness": SUITE, "flight": FLIGHT_SUITE}
 
 
+class SuiteError(ValueError):
+  """A condition that the suite does not have."""
+
+
 def condition(name, suite=SUITE) -> Condition:
-  """The suite's condition of a name; ValueError if there is none."""
+  """The suite's condition of a name; SuiteError if there is none."""
   for c in suite:
     if c.name == name:
       return c
-  raise ValueError(f"unknown condition {name!r}; this suite has {', '.join(c.name for c in suite)}")
+  raise SuiteError(f"unknown condition {name!r}; this suite has {', '.join(c.name for c in suite)}")
 
 
 def chosen(suite, names=None) -> tuple:

@@ -154,15 +154,6 @@ def acquire(path, file=None) -> Lock:
   return Lock(path, fd, describe_owner(previous) if previous else None, file)
 
 
-def drop_own_lock(path) -> None:
-  """Removes path's lock file where it names this process: what Lock.release does, for a
-  stop that skips the release (the kernel drops the flock itself when the process ends)."""
-  file = pathlib.Path(path) / LOCK_FILE
-  with contextlib.suppress(OSError):
-    if file.read_text().strip() == owner_text():
-      file.unlink()
-
-
 @contextlib.contextmanager
 def locked(path):
   """Holds the directory's lock within; yields the Lock. RunDirError if another holds it."""

@@ -511,7 +511,8 @@ def start(args) -> pathlib.Path:
   except FileExistsError as e:
     raise FileExistsError(f"{e}; --resume continues a run") from None
   with cli.guard(lambda: kept_note(run_dir, cfg), lambda: abandon(run_dir, created)):
-    with rundir.locked(run_dir):
+    # the lock's release is a cleanup too: a stop by the signal watcher skips the with's
+    with rundir.locked(run_dir) as lock, cli.guard(None, lock.release):
       if not rundir.is_empty(run_dir):  # another process started a run in it meanwhile
         raise FileExistsError(f"directory {run_dir} is not empty (use --resume to continue it)")
       with cli.guard(None, lambda: remove_if_no_checkpoint(run_dir)):
@@ -522,10 +523,8 @@ def start(args) -> pathlib.Path:
 
 
 def abandon(run_dir, created: bool) -> None:
-  """After a failed or interrupted start: this process's lock file gone (a forced stop
-  skips its release), and the directory too if this run created it and left it empty."""
-  from detumble_jax import rundir  # pylint: disable=import-outside-toplevel
-  rundir.drop_own_lock(run_dir)
+  """After a failed or interrupted start: the directory removed if this run created it and
+  left it empty."""
   if created and run_dir.is_dir() and not any(run_dir.iterdir()):
     run_dir.rmdir()
 
@@ -636,8 +635,7 @@ def resume(args) -> pathlib.Path:
   run_dir = pathlib.Path(args.resume)
   refuse_non_run_dir(run_dir)
   checkpoints.read_config(run_dir)  # a clear error for a directory that is no run
-  with cli.guard(lambda: kept_note(run_dir), lambda: rundir.drop_own_lock(run_dir)), \
-       rundir.locked(run_dir) as lock:
+  with rundir.locked(run_dir) as lock, cli.guard(lambda: kept_note(run_dir), lock.release):
     if lock.stale_owner:
       print(f"warning: {run_dir} was locked by {lock.stale_owner}, which is gone; "
             "taking it over", file=sys.stderr)

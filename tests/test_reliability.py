@@ -37,9 +37,13 @@ EVAL_SHORT = ["--episodes", "1", "--steps", "5", "--workers", "1"]
 
 # --- helpers -------------------------------------------------------------------------------
 def env() -> dict:
-  """A subprocess's environment: the CPU, the repository importable."""
+  """A subprocess's environment: the CPU, the repository importable, and no persistent
+  compile cache (the session's would let a training finish before the signal meant for its
+  compile)."""
   path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
-  return dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=path)
+  cache = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
+  return {**{k: v for k, v in os.environ.items() if k not in cache},
+          "JAX_PLATFORMS": "cpu", "PYTHONPATH": path}
 
 
 def start(module, *argv) -> subprocess.Popen:
@@ -66,21 +70,19 @@ def finish(proc, timeout=PROMPT_S) -> tuple:
 def wait_for_line(proc, text, timeout=PROMPT_S, required=True) -> str:
   """Reads proc's stdout until a line containing text (the test fails after timeout, and
   when the command ends first, unless not required); the lines read so far."""
-  seen, t0 = [], time.monotonic()
-  while time.monotonic() - t0 < timeout:
-    ready, _, _ = select.select([proc.stdout], [], [], max(0.0, t0 + timeout - time.monotonic()))
-    if not ready:
+  seen, t0, fd = b"", time.monotonic(), proc.stdout.fileno()
+  while time.monotonic() - t0 < timeout:  # the pipe's own bytes: no buffer hides a line
+    ready, _, _ = select.select([fd], [], [], max(0.0, t0 + timeout - time.monotonic()))
+    chunk = os.read(fd, 65536) if ready else b""
+    if not chunk:
       break
-    line = proc.stdout.readline()
-    if not line:
-      break
-    seen.append(line)
-    if text in line:
-      return "".join(seen)
+    seen += chunk
+    if text.encode() in seen:
+      return seen.decode(errors="replace")
   if not required:
-    return "".join(seen)
+    return seen.decode(errors="replace")
   proc.kill()
-  pytest.fail(f"no line with {text!r} within {timeout} s: {''.join(seen)!r} "
+  pytest.fail(f"no line with {text!r} within {timeout} s: {seen[-2000:]!r} "
               f"{proc.stderr.read()[-2000:]!r}")
   return ""
 
@@ -263,8 +265,8 @@ def test_train_interrupted_before_its_first_checkpoint_leaves_nothing(sig, tmp_p
   wait_for_line(proc, "devices:")  # the line before ppo.train: tracing and compiling follow
   time.sleep(2.0)
   proc.send_signal(sig)
-  rc, _, err = finish(proc)
-  assert rc == 128 + sig
+  rc, stdout, err = finish(proc)
+  assert rc == 128 + sig, (stdout, err[-3000:])
   line = only_line(err, f"interrupted ({signal.Signals(sig).name}): ")
   assert "no checkpoint had been saved" in line and "the same command starts the run again" in line
   assert not out.exists()

@@ -139,9 +139,8 @@ def test_new_run_that_fails_before_its_first_checkpoint_leaves_nothing(tmp_path,
   monkeypatch.setattr(ppo, "train", fails)
   empty = tmp_path / "empty"
   empty.mkdir()
-  for out in (tmp_path / "new", empty):
-    with pytest.raises(RuntimeError, match="inside training"):
-      train.main(["--exp", "smoke", "--out", str(out), "--quiet"])
+  for out in (tmp_path / "new", empty):  # a bug: its traceback and exit code 1 (cli.run_main)
+    assert train.main(["--exp", "smoke", "--out", str(out), "--quiet"]) == 1
   assert sorted(p.name for p in tmp_path.iterdir()) == ["empty"] and not list(empty.iterdir())
 
 

@@ -13,9 +13,11 @@ An interrupt always stops the command. Python runs a signal's handler in the mai
 only between bytecodes, so a main thread blocked in C++ (an XLA compile, a collective, the
 coordinator's connect) would not see it, and code that catches KeyboardInterrupt (a
 callback's wrapper) could swallow it. A watcher thread reads every signal from the wakeup
-fd (signal.set_wakeup_fd) as it arrives; where the command has not stopped GRACE_S after it
-(SWALLOWED_S where the handler ran), or at a second signal, the watcher runs the guards'
-cleanups itself, prints the line and ends the process (os._exit).
+fd (signal.set_wakeup_fd) as it arrives. Where the handler raised and the command runs on,
+the watcher signals the main thread again every POKE_S, and the handler raises again unless
+the command is unwinding (it handles the interrupt). Where the handler has not run GRACE_S
+after a signal, SWALLOWED_S after it first raised, or at a second signal, the watcher runs
+the guards' cleanups itself, prints the line and ends the process (os._exit).
 """
 
 import argparse

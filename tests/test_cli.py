@@ -17,6 +17,9 @@ import pytest
 
 from detumble_jax import cli
 
+# the commands run as subprocesses (fork then exec) while JAX runs in this process: JAX's
+# warning about fork and threads concerns code that runs in the child without exec
+pytestmark = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 # The command of the interrupt cases: body(mode) under run_main, a guard whose cleanup and

@@ -27,6 +27,9 @@ import pytest
 from experiments import registry
 from detumble_jax import checkpoints, eval as eval_lib, experiment, export, report, train
 
+# the commands run as subprocesses (fork then exec) while JAX runs in this process: JAX's
+# warning about fork and threads concerns code that runs in the child without exec
+pytestmark = pytest.mark.filterwarnings("ignore:os.fork\\(\\) was called:RuntimeWarning")
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "checkpoints" / "paper"
 # s: a command that should stop at once (one line) or be refused before its work; a

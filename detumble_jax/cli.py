@@ -84,7 +84,10 @@ def is_named(e: BaseException) -> bool:
   """Whether an exception is one the command names in one line (the module docstring)."""
   if isinstance(e, (OSError, MemoryError)):
     return True
-  return isinstance(e, Exception) and type(e).__module__.split(".")[0] in PACKAGES
+  module = type(e).__module__
+  if module == "__main__":  # a class of the command run as `python -m detumble_jax.export`
+    module = getattr(getattr(sys.modules.get("__main__"), "__spec__", None), "name", "") or ""
+  return isinstance(e, Exception) and module.split(".")[0] in PACKAGES
 
 
 def message(e: BaseException) -> str:

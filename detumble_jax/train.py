@@ -741,12 +741,19 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
   """The command: the distributed setup, then the run."""
-  from detumble_jax import backend, distributed  # pylint: disable=import-outside-toplevel
+  from detumble_jax import backend, cli, distributed  # pylint: disable=import-outside-toplevel
   args = parse_args(argv)
-  settings = distributed.settings(args.coordinator, args.num_processes, args.process_id)
-  if settings is not None:
-    distributed.initialize(settings, args.coordinator_timeout)  # before any JAX backend
-  backend.start()
+  with cli.guard("nothing was written"):  # start and resume say more where they write
+    settings = distributed.settings(args.coordinator, args.num_processes, args.process_id)
+    if settings is not None:
+      distributed.initialize(settings, args.coordinator_timeout)  # before any JAX backend
+    backend.start()
+    return _run(args)
+
+
+def _run(args) -> int:
+  """The run, and its last line."""
+  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
   try:
     run_dir = run(args)
   except distributed.Stop as e:

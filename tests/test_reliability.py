@@ -515,6 +515,21 @@ def test_the_rule_is_one_mechanism_every_entry_point_runs_under(monkeypatch):
   assert seen == [[f"--probe-{i}"] for i in range(len(commands))]
 
 
+@pytest.mark.parametrize("module, argv, message", [
+    ("detumble_jax.export", ["--format", "npz", "--out", "RUN/config.json"], "belongs to run"),
+    ("detumble_jax.eval", ["--episodes", "0"], "--episodes must be >= 1"),
+    ("detumble_jax.view", ["--episodes", "0"], "--episodes must be >= 1"),
+])
+def test_a_commands_own_error_is_one_line_when_run_as_a_module(module, argv, message, run_copy):
+  """Case 6.9: a class that a command defines (ExportError, EvalError, ViewError) is named
+  where the command runs as `python -m` (its module is __main__ then)."""
+  argv = [a.replace("RUN", str(run_copy)) for a in argv]
+  proc = subprocess.run([sys.executable, "-m", module, "--checkpoint", str(run_copy), *argv],
+                        cwd=ROOT, env=env(), capture_output=True, text=True, timeout=PROMPT_S,
+                        check=False)
+  assert proc.returncode == 2 and message in only_line(proc.stderr, "error: ")
+
+
 def test_a_report_line_follows_the_traceback_of_a_bug(run_copy, tmp_path, monkeypatch, capsys):
   """The rule's last part: an error the command cannot name (a bug) prints its traceback and
   a line asking for a report, exit code 1 (not 2)."""

@@ -72,8 +72,12 @@ class Parser(argparse.ArgumentParser):
 
 
 def drop_closed_loop_noise(unraisable, default=sys.unraisablehook):
-  """Drops the 'Event loop is closed' errors Orbax's threads raise after a failed restore."""
+  """Drops the 'Event loop is closed' errors Orbax's threads raise after a failed restore,
+  and an interrupt raised into a finalizer (__del__), where Python can only print it: the
+  watcher's next poke raises it again (_Signals)."""
   exc = unraisable.exc_value
+  if isinstance(exc, KeyboardInterrupt):
+    return
   if isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed":
     return
   default(unraisable)
@@ -205,12 +209,12 @@ class _Signals:
     self.thread = threading.Thread(target=self.watch, name="detumble_jax signals", daemon=True)
     self.thread.start()
 
-  def handler(self, signum, frame):  # pylint: disable=unused-argument
+  def handler(self, signum, frame):
     """Raises Interrupted, once; again where the first was swallowed (the main thread runs
     on, handling no KeyboardInterrupt), not while it unwinds (handling one)."""
     self.handled = time.monotonic()
-    if self.done:
-      return
+    if self.done or (frame is not None and frame.f_code is drop_closed_loop_noise.__code__):
+      return  # ended, or in the hook that drops an interrupt swallowed by a finalizer
     if self.raised is not None and (_unwinding(sys.exc_info()[1]) or _cleaning):
       return  # unwinding: the guards' cleanups run
     if self.raised is None:

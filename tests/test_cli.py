@@ -55,6 +55,12 @@ COMMAND = textwrap.dedent("""
             for _ in range(20):
               time.sleep(0.1)
             print("finally done", flush=True)
+        elif mode == "finalizer":  # the handler runs in a __del__, where Python prints it only
+          class Slow:
+            def __del__(self):
+              time.sleep(5)
+          Slow()
+          time.sleep(60)
         elif mode == "stubborn":  # swallows every interrupt: only the deadline stops it
           while True:
             try:
@@ -105,6 +111,12 @@ def test_a_swallowed_interrupt_is_raised_again():
   rc, out, err, took = interrupted("swallowed")
   assert rc == 130 and out == ["swallowed", "cleaned"] and err == "interrupted (SIGINT): the note\n"
   assert took < cli.GRACE_S  # at the watcher's next poke (POKE_S)
+
+
+def test_an_interrupt_swallowed_by_a_finalizer_is_raised_again_without_noise():
+  rc, out, err, took = interrupted("finalizer")
+  assert rc == 130 and out == ["cleaned"] and err == "interrupted (SIGINT): the note\n", err
+  assert took < cli.GRACE_S
 
 
 def test_an_interrupt_that_a_library_turned_into_its_error_is_an_interrupt():

@@ -48,9 +48,7 @@ def prepare_out(out, kind) -> Claim:
     raise FileExistsError(f"--out {out} exists and is not empty (results are never overwritten)")
   try:
     out.parent.mkdir(parents=True, exist_ok=True)
-    lock = rundir.acquire(out.parent, out.parent / LOCK.format(out.name))
-  except rundir.RunDirError as e:
-    raise rundir.RunDirError(f"--out {out} is being written by another command: {e}") from None
+    lock = rundir.acquire(out.parent, out.parent / LOCK.format(out.name), what=f"--out {out}")
   except OSError as e:
     raise OutputError(f"--out {out} is not writable: {e.strerror or e}") from e
   try:

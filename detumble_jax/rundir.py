@@ -90,7 +90,7 @@ def _read(fd) -> str:
   return os.pread(fd, 4096, 0).decode(errors="replace")
 
 
-def _flock_or_owner_check(fd, path, file):
+def _flock_or_owner_check(fd, path, file, what):
   """Takes the flock without waiting; RunDirError naming the owner if another holds it.
 
   Where the file system has no flock (ENOLCK, EOPNOTSUPP), a lock naming a live pid of
@@ -108,7 +108,7 @@ def _flock_or_owner_check(fd, path, file):
     held = (len(parts) == 2 and parts[0].isdigit() and parts[1] == socket.gethostname()
             and int(parts[0]) != os.getpid() and pid_alive(int(parts[0])))
   if held:
-    raise RunDirError(f"{path} is in use by {describe_owner(_read(fd))} (it holds {file})")
+    raise RunDirError(f"{what} is in use by {describe_owner(_read(fd))} (it holds {file})")
 
 
 class Lock:
@@ -128,15 +128,15 @@ class Lock:
     self.fd = None
 
 
-def acquire(path, file=None) -> Lock:
+def acquire(path, file=None, what=None) -> Lock:
   """The exclusive lock of an existing directory (its lock file: path/LOCK_FILE, or file);
-  RunDirError if a live process holds it."""
+  RunDirError, naming what (default: path), if a live process holds it."""
   path = pathlib.Path(path)
   file = path / LOCK_FILE if file is None else pathlib.Path(file)
   while True:
     fd = os.open(file, os.O_RDWR | os.O_CREAT, 0o644)
     try:
-      _flock_or_owner_check(fd, path, file)
+      _flock_or_owner_check(fd, path, file, path if what is None else what)
       # the owner before us unlinks the file on release: a lock on that unlinked file
       # would be no lock at all, so take the one now at the path
       if os.fstat(fd).st_ino == os.stat(file).st_ino:

@@ -477,7 +477,8 @@ def test_the_second_eval_into_one_out_is_refused_before_its_work(run_copy, tmp_p
     argv = ["--checkpoint", str(run_copy), "--policy", "zero", *EVAL_SHORT, "--out", str(out)]
     assert eval_lib.main(argv) == 2
     assert time.monotonic() - t0 < PROMPT_S
-    assert "is being written by another command" in only_line(capsys.readouterr().err, "error: ")
+    line = only_line(capsys.readouterr().err, f"error: --out {out} is in use by pid ")
+    assert f"it holds {tmp_path / '.out.lock'}" in line
   finally:
     first.kill()
     first.communicate()

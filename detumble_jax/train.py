@@ -631,7 +631,7 @@ def check_network(tree, cfg) -> None:
 def resume(args) -> pathlib.Path:
   """Continues a run from its newest intact checkpoint (from env step 0 where it has none:
   it stopped before its first); all checks before any write."""
-  from detumble_jax import checkpoints, cli, experiment, rundir  # pylint: disable=import-outside-toplevel
+  from detumble_jax import checkpoints, cli, rundir  # pylint: disable=import-outside-toplevel
   run_dir = pathlib.Path(args.resume)
   refuse_non_run_dir(run_dir)
   checkpoints.read_config(run_dir)  # a clear error for a directory that is no run

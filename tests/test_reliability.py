@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from experiments import registry
-from detumble_jax import checkpoints, eval as eval_lib, experiment, export, report, train
+from detumble_jax import checkpoints, eval as eval_lib, experiment, export, train
 
 # the commands run as subprocesses (fork then exec) while JAX runs in this process: JAX's
 # warning about fork and threads concerns code that runs in the child without exec

@@ -149,10 +149,8 @@ def prepare_suite(args):
   cfg, ckpt, _ = load_env_config(args)
   mlp = checkpoints.load_policy(ckpt)
   suite = robustness.chosen(robustness.SUITES[args.suite], args.conditions)
-  for cond in suite:
-    c = cond.env(cfg)
-    check_memory(replay.Replayer(c), args.episodes, args.steps or c.timing.episode_steps,
-                 policies=len(robustness.POLICIES))
+  steps = args.steps or max(cond.env(cfg).timing.episode_steps for cond in suite)
+  check_memory(replay.Replayer(cfg), args.episodes, steps, policies=len(robustness.POLICIES))
   claim = report.prepare_out(args.out, args.suite)
   return dict(cfg=cfg, ckpt=ckpt, mlp=mlp, claim=claim)
 
@@ -175,7 +173,8 @@ def check_memory(rp, n, steps, policies=1) -> None:
 
 # --- runs ---------------------------------------------------------------------------------
 def evaluate(args, s):
-  """Runs the protocol and the qualitative episode; writes the results into s['staging']."""
+  """Runs the protocol and the qualitative episode; writes the results into the claim's
+  staging directory."""
   t0 = time.time()
   steps, stage = s["steps"], s["claim"].staging
   workers = min(args.workers, args.episodes)
@@ -222,7 +221,7 @@ def evaluate(args, s):
 
 
 def run_suite(args, s):
-  """The chosen suite's conditions into s['staging']; returns its summary."""
+  """The chosen suite's conditions into the claim's staging directory; returns its summary."""
   t0 = time.time()
   suite = robustness.chosen(robustness.SUITES[args.suite], args.conditions)
   results = robustness.run_suite(s["cfg"], s["mlp"], args.episodes, args.seed, args.workers,

@@ -4,6 +4,7 @@ Orbax writes each step into a temporary directory and renames it when complete, 
 run killed mid-write leaves no step that `latest_step` would pick.
 """
 
+import contextlib
 import json
 import os
 import pathlib
@@ -72,11 +73,62 @@ def manager(run_dir, keep: int = 3) -> ocp.CheckpointManager:
 
 
 def save(mngr: ocp.CheckpointManager, step: int, params, meta: dict) -> None:
-  """Saves one checkpoint and waits until it is complete on disk."""
-  mngr.save(step, args=ocp.args.Composite(
-      params=ocp.args.StandardSave(params_to_tree(params)),
-      meta=ocp.args.JsonSave(meta)))
-  mngr.wait_until_finished()
+  """Saves one checkpoint and waits until it is complete on disk.
+
+  CheckpointError (one line: the reason, such as a full disk) where it cannot be written;
+  Orbax's threads' own error logs (a traceback per thread) are held back then, and shown
+  where the save succeeds after all."""
+  with _held_logs() as held:
+    try:
+      mngr.save(step, args=ocp.args.Composite(
+          params=ocp.args.StandardSave(params_to_tree(params)),
+          meta=ocp.args.JsonSave(meta)))
+      mngr.wait_until_finished()
+    except Exception as e:  # orbax and tensorstore raise many types for a failed write
+      held.clear()
+      raise CheckpointError(f"checkpoint {step} not saved in {mngr.directory}: "
+                            f"{write_failure(e)}; the checkpoints saved before it are "
+                            "intact") from e
+
+
+def write_failure(e: BaseException) -> str:
+  """The reason of a failed write in words: the OS error that tensorstore names by its code
+  (a full disk: 'No space left on device'), else the error's first line."""
+  import errno  # pylint: disable=import-outside-toplevel
+  import re  # pylint: disable=import-outside-toplevel
+  for exc in (e, e.__cause__, e.__context__):
+    if isinstance(exc, OSError) and exc.errno:
+      return os.strerror(exc.errno)
+    code = re.search(r"os_error_code='?(\d+)", str(exc)) if exc is not None else None
+    if code and int(code.group(1)) in errno.errorcode:
+      return os.strerror(int(code.group(1)))
+  text = str(e).strip()
+  return f"{type(e).__name__}: {text.splitlines()[0][:200]}" if text else type(e).__name__
+
+
+@contextlib.contextmanager
+def _held_logs():
+  """Within: the absl logger's records (Orbax's threads log each failure with a traceback)
+  are held in the yielded list instead of printed; those still held at the end are
+  printed then."""
+  import logging  # pylint: disable=import-outside-toplevel
+  held = []
+
+  class Hold(logging.Filter):
+
+    def filter(self, record):
+      held.append(record)
+      return False
+
+  logger = logging.getLogger("absl")
+  hold = Hold()
+  logger.addFilter(hold)
+  try:
+    yield held
+  finally:
+    logger.removeFilter(hold)
+    for record in held:
+      logger.handle(record)
 
 
 def latest(run_dir):
@@ -101,6 +153,17 @@ def steps(run_dir) -> list:
     return []
   with ocp.CheckpointManager(run_dir.resolve() / CKPT_DIR) as mngr:
     return sorted(mngr.all_steps())
+
+
+def saved_steps(run_dir) -> list:
+  """The steps of checkpoints/ whose folders Orbax finished (renamed from their temporary
+  names), oldest first, from the listing alone: no Orbax manager, so that an interrupt's
+  cleanup can ask from any thread."""
+  try:
+    names = [p.name for p in (pathlib.Path(run_dir) / CKPT_DIR).iterdir() if p.is_dir()]
+  except OSError:
+    return []
+  return sorted(int(n) for n in names if n.isdigit())
 
 
 def latest_intact(run_dir):
@@ -178,9 +241,20 @@ def read_config(run_dir) -> dict:
   if not path.is_file():
     raise CheckpointError(f"no {CONFIG_FILE} in {run_dir}")
   try:
-    return json.loads(path.read_text())
+    return json.loads(path.read_bytes().decode("utf-8"))
+  except UnicodeDecodeError as e:
+    raise CheckpointError(f"{path} is not UTF-8 text (byte {e.start} is "
+                          f"{e.object[e.start]:#04x})") from e
   except json.JSONDecodeError as e:
     raise CheckpointError(f"{path} is not valid JSON: {e.msg}") from e
+
+
+def read_experiment(run_dir):
+  """The config of a run or checkpoint directory (experiment.from_dict of its config.json;
+  its lines name the file)."""
+  from detumble_jax import experiment, rundir  # pylint: disable=import-outside-toplevel
+  path = pathlib.Path(run_dir) / CONFIG_FILE
+  return experiment.from_dict(read_config(run_dir), source=rundir.recorded_path(path))
 
 
 def write_config(run_dir, text: str) -> None:
@@ -194,8 +268,8 @@ def write_config(run_dir, text: str) -> None:
 
 def load_policy(checkpoint_dir):
   """The newest checkpoint of a run directory as a NumPy obs(66,) -> action(20,) MlpPolicy."""
-  from detumble_jax import experiment, policy  # pylint: disable=import-outside-toplevel
-  cfg = experiment.from_dict(read_config(checkpoint_dir))
+  from detumble_jax import policy  # pylint: disable=import-outside-toplevel
+  cfg = read_experiment(checkpoint_dir)
   try:
     step, tree, _ = latest(checkpoint_dir)
   except CheckpointError:

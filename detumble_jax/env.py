@@ -92,6 +92,10 @@ def step_normals(rng, scene: task.Scene):
                            jax.random.normal(k_sensor, (sensing.N_STEP_NORMALS,)))
 
 
+class ActionError(ValueError):
+  """An action that is not the env's (task.ACTION_SIZE entries)."""
+
+
 class DetumbleEnv(Env):
   """Dual-arm servicer holding a tumbling target; the policy drives the system to rest."""
 
@@ -219,6 +223,9 @@ class DetumbleEnv(Env):
   def step(self, state: State, action: jax.Array) -> State:
     """One 50 Hz policy step (task.actuate, 4 physics substeps, task.settle)."""
     cfg, scene, info = self._cfg, self._scene, state.info
+    if jp.shape(action) != (task.ACTION_SIZE,):
+      raise ActionError(f"action of shape {jp.shape(action)}: the env takes {task.ACTION_SIZE} "
+                        f"entries (14 joint deltas, then the 6-D wrench), in [-1, 1]")
     data = state.pipeline_state
     ctrl, applied, carry = task.actuate(scene, data.qpos[scene.idx.arm_qpos], action,
                                         task.carry_of(info), cfg)

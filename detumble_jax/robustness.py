@@ -17,7 +17,8 @@ import sys
 
 import numpy as np
 
-from detumble_jax import config as config_lib, episodes, metrics, policy as policy_lib, report
+from detumble_jax import (cli, config as config_lib, episodes, metrics, policy as policy_lib,
+                          report)
 from detumble_jax.metrics import RESIDUALS
 
 POLICIES = policy_lib.KINDS
@@ -141,12 +142,16 @@ FLIGHT_SUITE = (
 SUITES = {"robustness": SUITE, "flight": FLIGHT_SUITE}
 
 
+class SuiteError(ValueError):
+  """A condition that the suite does not have."""
+
+
 def condition(name, suite=SUITE) -> Condition:
-  """The suite's condition of a name; ValueError if there is none."""
+  """The suite's condition of a name; SuiteError if there is none."""
   for c in suite:
     if c.name == name:
       return c
-  raise ValueError(f"unknown condition {name!r}; this suite has {', '.join(c.name for c in suite)}")
+  raise SuiteError(f"unknown condition {name!r}; this suite has {', '.join(c.name for c in suite)}")
 
 
 def chosen(suite, names=None) -> tuple:
@@ -186,7 +191,8 @@ def run_condition(cfg, cond, mlp, n, seed, workers, steps=None, bar=None):
 
 def run_suite(cfg, mlp, n, seed, workers, steps=None, suite=SUITE):
   """{condition: {policy kind: summary}} over a suite's conditions (one progress bar)."""
-  with episodes.progress(len(suite) * len(POLICIES) * n, steps or cfg.timing.episode_steps) as bar:
+  total = len(suite) * len(POLICIES) * n
+  with cli.progress(total, steps or cfg.timing.episode_steps) as bar:
     return {c.name: run_condition(cfg, c, mlp, n, seed, workers, steps, bar) for c in suite}
 
 

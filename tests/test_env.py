@@ -234,3 +234,12 @@ def test_collisions_are_counted(env, step):
   overflow = lambda k: model_lib.broadphase_overflow(gaps, groups, k)
   assert float(s2.metrics["broadphase_overflow"]) == overflow(env.config.solver.max_geom_pairs)
   assert overflow(config_lib.BROADPHASE_PAIRS) == 0 and overflow(1) > 0
+
+
+def test_an_action_of_the_wrong_width_names_the_expected_size(env, step):
+  """Refused while tracing, before any compile, with the size the env takes."""
+  from detumble_jax.env import ActionError  # pylint: disable=import-outside-toplevel
+  state = env.reset(jax.random.PRNGKey(0))
+  for bad in (jp.zeros(19), jp.zeros(21), jp.zeros((2, 20))):
+    with pytest.raises(ActionError, match=r"takes 20 entries"):
+      env.step(state, bad)

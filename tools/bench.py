@@ -12,7 +12,6 @@ PPO entry; split_from_trace says how). --ppo-variant: the PPO measurement again 
 overrides (a switch of detumble_jax.switches, say), in the same process.
 """
 
-import argparse
 import contextlib
 import datetime
 import functools
@@ -25,6 +24,8 @@ import subprocess
 import sys
 import tempfile
 import time
+
+from detumble_jax import cli
 
 SCOPE_PREFIX = "bench_"  # the named scopes put around Brax's functions (named_pieces)
 # (module, function, piece) of the Brax functions whose ops a trace attributes by name
@@ -429,8 +430,13 @@ def bench_episode_logging(cfg, repeats: int = 20) -> dict:
 
 
 def main(argv=None) -> int:
+  """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input."""
+  return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
   """Runs the benchmark and writes its JSON."""
-  p = argparse.ArgumentParser(prog="python -m tools.bench")
+  p = cli.Parser(prog="python -m tools.bench")
   p.add_argument("--exp", default="paper", help="experiment (experiments.REGISTRY)")
   p.add_argument("--impl", nargs="*", default=None,
                  help="MJX implementations (solver.impl); default warp and jax where Warp "

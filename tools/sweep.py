@@ -18,7 +18,12 @@ import subprocess
 import sys
 import time
 
+from detumble_jax import cli
 from tools import run_timing
+
+
+class SweepError(ValueError):
+  """A sweep that cannot start (repeated point names, an existing --out)."""
 
 
 def parse_point(text: str):
@@ -79,7 +84,12 @@ def table(records) -> list:
 
 
 def main(argv=None) -> int:
-  ap = argparse.ArgumentParser(prog="python -m tools.sweep", description=__doc__.split("\n")[0])
+  """Entry point (cli.run_main): one 'error: ...' line and exit code 2 on bad input."""
+  return cli.run_main(_main, argv)
+
+
+def _main(argv) -> int:
+  ap = cli.Parser(prog="python -m tools.sweep", description=__doc__.split("\n")[0])
   ap.add_argument("--exp", required=True, help="experiment name (experiments registry)")
   ap.add_argument("--out", type=pathlib.Path, required=True, help="a new directory")
   ap.add_argument("--point", dest="points", type=parse_point, action="append", required=True,
@@ -88,11 +98,9 @@ def main(argv=None) -> int:
   args, extra = ap.parse_known_args(argv)
   names = [n for n, _ in args.points]
   if len(set(names)) != len(names):
-    print("error: point names repeat", file=sys.stderr)
-    return 2
+    raise SweepError(f"point names repeat: {', '.join(names)}")
   if args.out.exists():
-    print(f"error: --out {args.out} exists (a sweep writes a new directory)", file=sys.stderr)
-    return 2
+    raise SweepError(f"--out {args.out} exists (a sweep writes a new directory)")
   args.out.mkdir(parents=True)
   records = []
   for name, overrides in args.points:

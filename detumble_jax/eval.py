@@ -136,6 +136,10 @@ def prepare(args):
     pol = policy_lib.make_policy(args.policy, frozen, rp.model, mlp)
   else:
     pol = exported_policy(args.policy)
+    if pol.obs_size != rp.obs_size:
+      raise EvalError(f"--policy {args.policy} takes {pol.obs_size}-float observations, the "
+                      f"config of {source} gives {rp.obs_size} (observation.history, "
+                      f"observation.estimator): evaluate it with the config it was exported from")
   steps = args.steps or cfg.timing.episode_steps
   check_memory(rp, args.episodes, steps, policies=1)
   claim = report.prepare_out(args.out, args.policy.partition(":")[0])

@@ -215,18 +215,21 @@ class OnnxPolicy:
     self._check()
 
   def _check(self):
-    """ExportError unless the graph takes `obs` (batch, 66) and gives `action` (batch, 20)."""
+    """ExportError unless the graph takes `obs` (batch, n) and gives `action` (batch, 20);
+    n (obs_size) is the graph's own input width (task.observation_size of its config)."""
     ins, outs = self.session.get_inputs(), self.session.get_outputs()
     names = ([i.name for i in ins], [o.name for o in outs])
     if names[0] != [INPUT] or OUTPUT not in names[1]:
       raise ExportError(f"{self.path} does not fit the policy's interface: its inputs are "
                         f"{names[0]} and outputs {names[1]}, not [{INPUT!r}] and {OUTPUT!r}")
+    width = ins[0].shape[-1] if ins[0].shape else None
+    self.obs_size = width if isinstance(width, int) and width > 0 else observe.OBS_SIZE
     try:
-      out = self(np.zeros((1, observe.OBS_SIZE), np.float32))
+      out = self(np.zeros((1, self.obs_size), np.float32))
     except Exception as e:  # onnxruntime raises its own types for a graph that does not run
-      raise ExportError(f"{self.path} does not run on a (1, {observe.OBS_SIZE}) observation: "
+      raise ExportError(f"{self.path} does not run on a (1, {self.obs_size}) observation: "
                         f"{type(e).__name__}: {str(e).splitlines()[0][:200]}") from None
-    fits(self.path, out)
+    fits(self.path, out, self.obs_size)
 
   def __call__(self, obs):
     x = np.asarray(obs, np.float32)
@@ -243,16 +246,18 @@ class OnnxPolicy:
 
 
 def load_onnx_policy(path):
-  """The exported ONNX file at path as an obs (..., 66) -> action (..., 20) callable."""
+  """The exported ONNX file at path as an obs (..., n) -> action (..., 20) callable (n: its
+  obs_size)."""
   return OnnxPolicy(path)
 
 
 # --- npz -----------------------------------------------------------------------------------
-def fits(path, action) -> None:
-  """ExportError unless a policy's action for one observation is (1, 20) and finite."""
+def fits(path, action, obs_size) -> None:
+  """ExportError unless a policy's action for one observation (1, obs_size) is (1, 20) and
+  finite."""
   action = np.asarray(action)
   if action.shape != (1, policy_lib.ACTION_SIZE) or not np.all(np.isfinite(action)):
-    raise ExportError(f"{path} does not fit the policy's interface: a (1, {observe.OBS_SIZE}) "
+    raise ExportError(f"{path} does not fit the policy's interface: a (1, {obs_size}) "
                       f"observation gives an action of shape {action.shape}"
                       f"{'' if np.all(np.isfinite(action)) else ' with non-finite entries'}, "
                       f"not (1, {policy_lib.ACTION_SIZE})")
@@ -291,10 +296,12 @@ def npz_arrays(path) -> dict:
     if str(arrays[key]) not in known:
       raise ExportError(f"{path}: {key} {str(arrays[key])!r} is unknown (known: "
                         f"{', '.join(sorted(known))})")
-  width = observe.OBS_SIZE
-  for key in ("mean", "std"):
-    if arrays[key].shape != (width,):
-      raise ExportError(f"{path}: {key} has shape {arrays[key].shape}, not ({width},)")
+  if arrays["mean"].ndim != 1 or arrays["mean"].shape[0] < observe.OBS_SIZE:
+    raise ExportError(f"{path}: mean has shape {arrays['mean'].shape}, not (n,) with n at "
+                      f"least {observe.OBS_SIZE} (task.observation_size)")
+  width = arrays["mean"].shape[0]  # the observation's size
+  if arrays["std"].shape != (width,):
+    raise ExportError(f"{path}: std has shape {arrays['std'].shape}, not ({width},)")
   for i in range(int(arrays["n_layers"])):
     kernel, bias = arrays[f"kernel_{i}"], arrays[f"bias_{i}"]
     if kernel.ndim != 2 or kernel.shape[0] != width or bias.shape != kernel.shape[1:]:
@@ -305,7 +312,8 @@ def npz_arrays(path) -> dict:
 
 
 def load_npz_policy(path):
-  """An exported .npz as an obs (..., 66) -> action (..., 20) callable: NumPy only, float32.
+  """An exported .npz as an obs (..., n) -> action (..., 20) callable (n: its obs_size): NumPy
+  only, float32.
 
   ExportError (one line, naming the file) for a file that does not fit (npz_arrays, fits)."""
   z = npz_arrays(path)
@@ -319,8 +327,9 @@ def load_npz_policy(path):
       x = x @ kernel + bias
       x = act(x) if i < n - 1 else x
     return np.tanh(x[..., : x.shape[-1] // 2]) if tanh_head else np.clip(x, -1.0, 1.0)
+  policy.obs_size = mean.shape[0]
   with np.errstate(all="ignore"):  # a non-finite action is refused by fits, not warned of
-    fits(path, policy(np.zeros((1, observe.OBS_SIZE), np.float32)))
+    fits(path, policy(np.zeros((1, policy.obs_size), np.float32)), policy.obs_size)
   return policy
 
 

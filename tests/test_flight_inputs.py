@@ -203,7 +203,8 @@ def test_sensor_noise_follows_the_curriculum_level(full_env):
 
 
 # --- a variant trained, exported, replayed --------------------------------------------------
-def test_a_trained_variant_exports_and_replays_as_its_checkpoint(flight_smoke_run, tmp_path):
+def test_a_trained_variant_exports_and_replays_as_its_checkpoint(flight_smoke_run, tmp_path,
+                                                                 capsys):
   """flight_full_smoke, trained end to end: its checkpoint is a NumPy policy of the sensors'
   observation alone; its ONNX export replays the same episodes as the checkpoint."""
   from detumble_jax import checkpoints, eval as eval_lib, export  # pylint: disable=C0415
@@ -221,6 +222,10 @@ def test_a_trained_variant_exports_and_replays_as_its_checkpoint(flight_smoke_ru
     with np.load(out / "episodes.npz") as f:
       rows[name] = {k: f[k] for k in ("final_v_deb", "final_w_deb", "final_v_base",
                                        "final_w_base", "norms")}
+  # the export under another config (Table I's 66 floats) is refused in one line
+  assert eval_lib.main(["--policy", f"onnx:{onnx}", "--episodes", "2", "--out",
+                        str(tmp_path / "mismatch")]) == 2
+  assert f"takes {task.observation_size(cfg)}-float observations" in capsys.readouterr().err
   # float32 MLPs in NumPy and onnxruntime round differently (actions within 2e-6): the
   # residuals of such a pair differed by at most 2e-6 of themselves over 8 episodes
   for k, v in rows["checkpoint"].items():

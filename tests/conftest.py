@@ -62,6 +62,21 @@ class Ran(NamedTuple):
   timed_out: bool
 
 
+PR_SET_PDEATHSIG = 1  # prctl(2): the signal a child gets when the thread that forked it ends
+
+
+def die_with_parent() -> None:
+  """In a job's child before it runs: SIGKILL it when the session's job thread ends, so that a
+  pytest killed (SIGTERM, SIGKILL) or interrupted leaves no training running (Linux; a no-op
+  where prctl is missing)."""
+  import ctypes  # pylint: disable=import-outside-toplevel
+  import signal  # pylint: disable=import-outside-toplevel
+  try:
+    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+  except (OSError, AttributeError):
+    pass
+
+
 class Jobs:
   """Steps run one after another in a thread of their own. A step launches a job (processes
   started together, with one deadline) and returns what the tests read; its result or
@@ -118,7 +133,8 @@ class Jobs:
       for i, (argv, cwd, env) in enumerate(commands):
         out, err = self.root / f"{name}.{i}.out", self.root / f"{name}.{i}.err"
         with open(out, "w") as o, open(err, "w") as e:
-          self.procs.append(subprocess.Popen(argv, cwd=cwd, env=env, stdout=o, stderr=e))
+          self.procs.append(subprocess.Popen(argv, cwd=cwd, env=env, stdout=o, stderr=e,
+                                             preexec_fn=die_with_parent))
         files.append((out, err))
     procs = self.procs
     deadline = float("inf") if timeout_s is None else time.monotonic() + timeout_s

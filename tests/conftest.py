@@ -65,16 +65,24 @@ class Ran(NamedTuple):
 PR_SET_PDEATHSIG = 1  # prctl(2): the signal a child gets when the thread that forked it ends
 
 
+def _prctl():
+  """libc's prctl, looked up here: a forked child of a threaded process must not load code."""
+  import ctypes  # pylint: disable=import-outside-toplevel
+  try:
+    return ctypes.CDLL(None, use_errno=True).prctl
+  except (OSError, AttributeError):
+    return None
+
+
+_PRCTL = _prctl()
+
+
 def die_with_parent() -> None:
   """In a job's child before it runs: SIGKILL it when the session's job thread ends, so that a
   pytest killed (SIGTERM, SIGKILL) or interrupted leaves no training running (Linux; a no-op
   where prctl is missing)."""
-  import ctypes  # pylint: disable=import-outside-toplevel
-  import signal  # pylint: disable=import-outside-toplevel
-  try:
-    ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
-  except (OSError, AttributeError):
-    pass
+  if _PRCTL is not None:
+    _PRCTL(PR_SET_PDEATHSIG, 9, 0, 0, 0)  # 9: SIGKILL
 
 
 class Jobs:

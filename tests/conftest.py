@@ -62,27 +62,17 @@ class Ran(NamedTuple):
   timed_out: bool
 
 
-PR_SET_PDEATHSIG = 1  # prctl(2): the signal a child gets when the thread that forked it ends
+# A job's command runs under this prelude: prctl(PR_SET_PDEATHSIG, SIGKILL) kills it when the
+# session's job thread ends (pytest killed or interrupted), then it becomes the command. As a
+# prelude, not a preexec_fn: that would make subprocess fork a process running JAX's threads.
+DIE_WITH_PARENT = ("import ctypes, os, sys; ctypes.CDLL(None).prctl(1, 9, 0, 0, 0); "
+                   "os.getppid() == int(sys.argv[1]) or sys.exit(1); "
+                   "os.execvp(sys.argv[2], sys.argv[2:])")
 
 
-def _prctl():
-  """libc's prctl, looked up here: a forked child of a threaded process must not load code."""
-  import ctypes  # pylint: disable=import-outside-toplevel
-  try:
-    return ctypes.CDLL(None, use_errno=True).prctl
-  except (OSError, AttributeError):
-    return None
-
-
-_PRCTL = _prctl()
-
-
-def die_with_parent() -> None:
-  """In a job's child before it runs: SIGKILL it when the session's job thread ends, so that a
-  pytest killed (SIGTERM, SIGKILL) or interrupted leaves no training running (Linux; a no-op
-  where prctl is missing)."""
-  if _PRCTL is not None:
-    _PRCTL(PR_SET_PDEATHSIG, 9, 0, 0, 0)  # 9: SIGKILL
+def dies_with_parent(argv) -> list:
+  """argv run so that it is killed when the thread that starts it ends (Linux)."""
+  return [sys.executable, "-c", DIE_WITH_PARENT, str(os.getpid()), *argv]
 
 
 class Jobs:
@@ -141,8 +131,8 @@ class Jobs:
       for i, (argv, cwd, env) in enumerate(commands):
         out, err = self.root / f"{name}.{i}.out", self.root / f"{name}.{i}.err"
         with open(out, "w") as o, open(err, "w") as e:
-          self.procs.append(subprocess.Popen(argv, cwd=cwd, env=env, stdout=o, stderr=e,
-                                             preexec_fn=die_with_parent))
+          self.procs.append(subprocess.Popen(dies_with_parent(argv), cwd=cwd, env=env,
+                                             stdout=o, stderr=e))
         files.append((out, err))
     procs = self.procs
     deadline = float("inf") if timeout_s is None else time.monotonic() + timeout_s

@@ -165,8 +165,8 @@ def _unwinding(exc) -> bool:
 
 
 def _interrupt_pending() -> bool:
-  """Whether the handler has raised Interrupted in this command."""
-  return bool(_active) and _active[0] is not None and _active[0].raised is not None
+  """Whether a signal reached this command (the handler ran, or the watcher read it)."""
+  return bool(_active) and _active[0] is not None and _active[0].signalled()
 
 
 def _forced_note(signum: int) -> str:  # pylint: disable=unused-argument
@@ -209,6 +209,11 @@ class _Signals:
     self.thread = threading.Thread(target=self.watch, name="detumble_jax signals", daemon=True)
     self.thread.start()
 
+  def signalled(self) -> bool:
+    """Whether SIGINT or SIGTERM reached the command: an error after it is its consequence
+    (a peer process that the signal stopped, a wait that it cut short)."""
+    return self.raised is not None or self.first is not None
+
   def handler(self, signum, frame):
     """Raises Interrupted, once; again where the first was swallowed (the main thread runs
     on, handling no KeyboardInterrupt), not while it unwinds (handling one)."""
@@ -217,6 +222,9 @@ class _Signals:
       return  # ended, or in the hook that drops an interrupt swallowed by a finalizer
     if self.raised is not None and (_unwinding(sys.exc_info()[1]) or _cleaning):
       return  # unwinding: the guards' cleanups run
+    if _cleaning:  # an error unwinds (a collective whose peer stopped): its cleanup finishes,
+      self.raised = self.handled  # and the command ends as interrupted (_run); pokes follow
+      return
     if self.raised is None:
       self.raised = self.handled
     raise Interrupted(signum)
@@ -327,7 +335,7 @@ def _run(body, argv, prefix, signals):
     if signals is not None:
       signals.done = True  # caught: the handler raises no more
     # an interrupt, or what a library made of it (a callback's wrapper turns it into its error)
-    if isinstance(e, KeyboardInterrupt) or (signals is not None and signals.raised is not None):
+    if isinstance(e, KeyboardInterrupt) or (signals is not None and signals.signalled()):
       signum = getattr(e, "signum", None) or (signals.first[0] if signals and signals.first
                                               else signal.SIGINT)
       return 128 + signum, interrupted_line(signum, _notes[0] if _notes else None)

@@ -49,6 +49,27 @@ class DistributedError(ValueError):
   """Bad distributed settings, or processes that could not connect."""
 
 
+class PeerLost(DistributedError):
+  """A collective failed because another process of the run stopped."""
+
+
+# what XLA's CPU collectives (Gloo) and the coordination service say when a peer has gone
+PEER_LOST_MARKS = ("Gloo", "Connection reset by peer", "Connection closed by peer",
+                   "another task", "heartbeat")
+
+
+def peer_lost(e: BaseException) -> Optional[PeerLost]:
+  """PeerLost for a JAX runtime error of a distributed run whose peer stopped, else None."""
+  import jax  # pylint: disable=import-outside-toplevel
+  if process_count() < 2 or not isinstance(e, jax.errors.JaxRuntimeError):
+    return None
+  text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+  if not any(mark in text for mark in PEER_LOST_MARKS):
+    return None
+  return PeerLost(f"{describe()}: another process of the run stopped, so this one stops too "
+                  f"({text})")
+
+
 class Stop(Exception):
   """Process 0 sent no plan: its run was refused (`refused`) or had nothing left to train."""
 

@@ -562,6 +562,11 @@ def _run(args) -> int:
       ) from None
     print(f"{distributed.describe()}: nothing to train (process 0 found the run complete)")
     return 0
+  except Exception as e:  # pylint: disable=broad-except
+    lost = distributed.peer_lost(e)
+    if lost is None:
+      raise
+    raise lost from None
   if run_dir is None:
     print(f"{distributed.describe()}: trained; process 0 wrote the run")
   else:

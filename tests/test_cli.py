@@ -30,8 +30,17 @@ COMMAND = textwrap.dedent("""
 
     def body(argv):
       mode = argv[0]
-      with cli.guard(lambda: "the note", lambda: print("cleaned", flush=True)):
+
+      def cleanup():
+        if mode == "error":  # a slow cleanup of an error, which the signal comes into
+          for _ in range(20):
+            time.sleep(0.1)
+        print("cleaned", flush=True)
+
+      with cli.guard(lambda: "the note", cleanup):
         print("ready", flush=True)
+        if mode == "error":  # a collective whose peer process the signal stopped first
+          raise RuntimeError("peer gone")
         if mode == "python":  # Python code: the handler runs at once
           time.sleep(60)
         elif mode == "blocked":  # a main thread that never sees a signal (as in an XLA compile)
@@ -128,6 +137,12 @@ def test_the_pokes_do_not_cut_a_cleanup_short():
   rc, out, err, took = interrupted("unwinding")
   assert rc == 130 and out == ["finally done", "cleaned"], (out, err)
   assert err == "interrupted (SIGINT): the note\n" and took >= 2.0
+
+
+def test_a_signal_into_the_cleanup_of_an_error_lets_it_finish_and_is_the_exit():
+  rc, out, err, took = interrupted("error")
+  assert rc == 130 and out == ["cleaned"] and err == "interrupted (SIGINT): the note\n", (out, err)
+  assert took < cli.GRACE_S
 
 
 def test_a_second_signal_stops_at_once():

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from experiments import registry
-from detumble_jax import checkpoints, eval as eval_lib, experiment, export, train
+from detumble_jax import checkpoints, cli, eval as eval_lib, experiment, export, train
 
 # the commands run as subprocesses (fork then exec) while JAX runs in this process: JAX's
 # warning about fork and threads concerns code that runs in the child without exec
@@ -204,22 +204,52 @@ def test_interrupt_stops_a_process_blocked_in_the_coordinator_wait():
 
 
 def test_sigterm_stops_connected_distributed_processes(tmp_path):
-  """Case 2.4: JAX's preemption service caught SIGTERM in a distributed run, which ran on."""
+  """Case 2.4: JAX's preemption service caught SIGTERM in a distributed run, which ran on.
+  Process 1 is stopped first; process 0, whose collectives then fail, stops with one line of
+  its own (its peer is gone) or, where the signal comes first, as interrupted."""
   address, out = f"127.0.0.1:{free_port()}", tmp_path / "run"
   procs = [start("detumble_jax.train", "--exp", "smoke", "--out", out, "--coordinator", address,
                  "--num-processes", 2, "--process-id", i) for i in (0, 1)]
   try:
     wait_for_line(procs[0], "tensorboard --logdir")  # both connected; process 0 started the run
+    lines = {}  # exit code: the command's own lines
     for proc in reversed(procs):
       proc.send_signal(signal.SIGTERM)
       rc, _, err = finish(proc)
-      assert rc == 128 + signal.SIGTERM, err[-2000:]
-      assert [l for l in err.splitlines() if l.startswith("interrupted (SIGTERM): ")], err[-2000:]
+      lines[rc] = [l for l in err.splitlines() if l.startswith(("interrupted (", "error: "))]
+      peer_gone = proc is procs[0] and rc == 2
+      assert rc == 128 + signal.SIGTERM or peer_gone, err[-2000:]
+      start_text = ("error: process 0 of 2: another process of the run stopped" if peer_gone
+                    else "interrupted (SIGTERM): ")
+      assert len(lines[rc]) == 1 and lines[rc][0].startswith(start_text), err[-2000:]
   finally:
     for proc in procs:
       if proc.poll() is None:
         proc.kill()
-  assert not out.exists()
+  # on a busy machine process 0 may have saved its first checkpoint meanwhile: then the run
+  # is kept, and resumable; else nothing is left
+  if out.is_dir() and checkpoints.saved_steps(out):
+    assert (out / checkpoints.CONFIG_FILE).is_file()
+  else:
+    assert not out.exists(), sorted(map(str, out.rglob("*")))
+
+
+def test_a_collective_whose_peer_stopped_is_one_line_of_its_own(monkeypatch):
+  """Case 2.4, the other side: process 0's all-reduce failing as process 1 stops was a
+  traceback with a request for a bug report."""
+  import jax  # pylint: disable=import-outside-toplevel
+  from detumble_jax import distributed  # pylint: disable=import-outside-toplevel
+  gloo = jax.errors.JaxRuntimeError(  # as XLA:CPU's Gloo said it in that run
+      "UNKNOWN: Gloo all-reduce failed: [external/gloo/gloo/transport/tcp/pair.cc:538] Read "
+      "error [127.0.0.1]:52642: Connection reset by peer")
+  assert distributed.peer_lost(gloo) is None  # one process: no peer to lose
+  monkeypatch.setattr(distributed, "process_count", lambda: 2)
+  monkeypatch.setattr(distributed, "process_index", lambda: 0)
+  lost = distributed.peer_lost(gloo)
+  assert isinstance(lost, distributed.PeerLost) and cli.is_named(lost)
+  assert str(lost).startswith("process 0 of 2: another process of the run stopped")
+  assert distributed.peer_lost(jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory")) is None
+  assert distributed.peer_lost(ValueError("Gloo")) is None
 
 
 # --- 3: unbounded sizes ----------------------------------------------------------------------

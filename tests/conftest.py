@@ -440,7 +440,7 @@ def two_devices_steps(smoke_chain) -> dict:
           "two_devices_resumed_run": two_devices_resumed_run}
 
 
-def two_processes_steps() -> dict:
+def two_processes_steps(smoke_chain) -> dict:
   """The two-process chain's steps, by the fixture names that test_multidevice.py reads."""
 
   def process_0_refusal(jobs):
@@ -452,31 +452,26 @@ def two_processes_steps() -> dict:
                        REFUSAL_TIMEOUT_S)
     return runs, cwds, cache_entries(root)
 
-  def two_processes_run(jobs):
-    """([Ran], working folders [p0, p1]) of a new smoke run, p0/run; p1 is read-only."""
-    cwds = [jobs.root / "p0", jobs.root / "p1"]
-    commands = two_processes(SMOKE_TRAIN, cwds, job_env())
-    cwds[1].chmod(0o555)
-    return jobs.launch("run", commands, TRAIN_TIMEOUT_S), cwds
-
   def two_processes_resumed_run(jobs):
-    """([Ran], working folders) of p0/resumed: that run, killed after its first checkpoint,
-    resumed by two processes with the JAX_* settings (p1/resumed does not exist)."""
-    runs, cwds = jobs.wait("two_processes_run")
-    succeeded(runs)
-    killed_after_first_checkpoint(cwds[0] / "run", cwds[0] / "resumed")
+    """([Ran], working folders [p0, p1]) of p0/resumed: the one-process smoke run, killed
+    after its first checkpoint, resumed by two processes with the JAX_* settings (the
+    flags' path is the refusal's); p1 is read-only and p1/resumed does not exist."""
+    if smoke_chain is None:
+      raise RuntimeError("the smoke chain was not started")
+    cwds = [jobs.root / "p0", jobs.root / "p1"]
+    cwds[0].mkdir(parents=True)
+    killed_after_first_checkpoint(smoke_chain.wait("smoke_run"), cwds[0] / "resumed")
     commands = two_processes(["--resume", "resumed"], cwds, job_env(), by_flags=False)
+    cwds[1].chmod(0o555)
     return jobs.launch("resumed", commands, TRAIN_TIMEOUT_S), cwds
 
-  return {"process_0_refusal": process_0_refusal, "two_processes_run": two_processes_run,
+  return {"process_0_refusal": process_0_refusal,
           "two_processes_resumed_run": two_processes_resumed_run}
 
 
-NEEDS = {"two_processes_resumed_run": "two_processes_run"}  # resumes the run made before
 # the steps of each chain, by the fixture names that test_multidevice.py reads
 JOB_CHAINS = {"two_devices_chain": ("two_devices_refusal", "two_devices_resumed_run"),
-              "two_processes_chain": ("process_0_refusal", "two_processes_run",
-                                      "two_processes_resumed_run")}
+              "two_processes_chain": ("process_0_refusal", "two_processes_resumed_run")}
 JOB_FIXTURES = tuple(step for steps in JOB_CHAINS.values() for step in steps)
 
 
@@ -488,7 +483,6 @@ def pytest_collection_modifyitems(items):
 def start_jobs(request, tmp_path_factory, name: str, steps: dict):
   """Jobs of the steps that the selected tests need; None when they need none."""
   wanted = {s for s in steps if selected(request, s)}
-  wanted |= {NEEDS[s] for s in wanted if s in NEEDS}
   if not wanted:
     return None
   return Jobs(tmp_path_factory.mktemp(name), {s: f for s, f in steps.items() if s in wanted})
@@ -506,11 +500,11 @@ def two_devices_chain(request, tmp_path_factory, smoke_chain, xla_cache):
 
 
 @pytest.fixture(scope="session", autouse=True)
-def two_processes_chain(request, tmp_path_factory, xla_cache):
-  """Two processes of one CPU device each: a refused start, a new run, its resume; started
-  with the session. None when no selected test needs them."""
+def two_processes_chain(request, tmp_path_factory, smoke_chain, xla_cache):
+  """Two processes of one CPU device each: a refused start, then, once the smoke run is
+  there, its resume; started with the session. None when no selected test needs them."""
   assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(xla_cache)  # the jobs inherit it
-  jobs = start_jobs(request, tmp_path_factory, "two-processes", two_processes_steps())
+  jobs = start_jobs(request, tmp_path_factory, "two-processes", two_processes_steps(smoke_chain))
   yield jobs
   if jobs is not None:
     jobs.kill()

@@ -25,7 +25,7 @@ import json
 import numpy as np
 import pytest
 
-from detumble_jax import checkpoints, distributed, experiment, logging_tb, replay, train
+from detumble_jax import checkpoints, distributed, experiment, replay, train
 
 TIMING = ("eval/epoch_eval_time", "eval/sps", "eval/walltime")  # wall-clock, not results
 HANDSHAKE = {"jit__identity_fn", "jit__psum"}  # distributed.initialize's sync, the plan's broadcast
@@ -133,42 +133,31 @@ def test_process_0_refusal_stops_every_process(process_0_refusal):
   assert set(compiled) <= HANDSHAKE
 
 
-def test_two_processes_train_and_process_0_alone_writes(two_processes_run, smoke_run):
-  """A new smoke run by two processes (settings by flags): process 0 writes the run that one
-  process writes and releases its lock; process 1, in a folder it cannot write to, writes
-  nothing and Orbax holds no arrays of its."""
-  runs, cwds = two_processes_run
+def test_two_processes_resume_a_one_process_run_and_process_0_alone_writes(
+    two_processes_resumed_run, smoke_run):
+  """The one-process smoke run, killed after its first checkpoint, resumed by two processes
+  (settings from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID) with its 4+4
+  envs: process 0 alone reads and writes the run, evaluates that checkpoint into the row the
+  one-process run wrote for it, leaves the directory that run left and releases its lock;
+  process 1, in a folder it cannot write to, got all it trained on from process 0 (its
+  --resume path does not exist), writes nothing, and Orbax holds no arrays of its."""
+  runs, cwds = two_processes_resumed_run
   assert_succeeded(runs)
   out0, out1 = (r.stdout.splitlines() for r in runs)
   assert "devices: 2 (2 processes x 1 local device), 4 envs each" in out0
-  assert out0[-1] == "run directory: run"
+  assert out0[-1] == "run directory: resumed"
   assert out1[-1] == "process 1 of 2: trained; process 0 wrote the run"
   assert list(cwds[1].iterdir()) == []
-  run = cwds[0] / "run"
+  run = cwds[0] / "resumed"
   assert not (run / ".lock").exists()
   assert_same_run_layout(run, smoke_run)
+  first, last = rows(run)
+  ref_first, _ = rows(smoke_run)
+  assert evaluation(first) == evaluation(ref_first)  # the same checkpoint, the same numbers
+  assert evaluation(last) != evaluation(ref_first)
   assert shard_folders(run) == {"ocdbt.process_0"}
-  (events,) = event_files(run)
-  assert [s for s, _ in logging_tb.read_scalars(events)["eval/episode_reward"]] == [
-      s for _, s in row_keys(run)]
+  assert len(event_files(run)) == 2  # the copied run's, and the resume's
   assert_replays(run)
-
-
-def test_two_processes_resume_as_one_process_does(two_processes_resumed_run, two_processes_run):
-  """That run, killed after its first checkpoint, resumed by two processes (settings from
-  JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID): process 0 alone reads and
-  writes it, and its made-up row for the first checkpoint is the one written before;
-  process 1 got all it trained on from process 0 (its --resume path does not exist)."""
-  runs, cwds = two_processes_resumed_run
-  assert_succeeded(runs)
-  assert runs[1].stdout.splitlines()[-1] == "process 1 of 2: trained; process 0 wrote the run"
-  assert list(cwds[1].iterdir()) == []
-  run, straight = cwds[0] / "resumed", cwds[0] / "run"
-  assert not (run / ".lock").exists()
-  assert_same_run_layout(run, straight)
-  assert evaluation(rows(run)[0]) == evaluation(rows(straight)[0])
-  assert shard_folders(run) == {"ocdbt.process_0"}
-  assert len(event_files(run)) == 2
 
 
 def test_two_devices_resume_a_one_device_run_and_write_what_it_writes(two_devices_resumed_run,

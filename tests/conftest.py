@@ -246,6 +246,36 @@ def flight_smoke_run(flight_smoke_chain) -> pathlib.Path:
   return flight_smoke_chain.wait("flight_smoke_run")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def bench_chain(request, tmp_path_factory):
+  """`python -m tools.bench --split` on the smoke experiment (8 envs, 3 epochs), started with
+  the session when a selected test needs it (its training step compiles without the cache,
+  so that XLA dumps its HLO: a long compile, beside the tests)."""
+  if not selected(request, "split_bench"):
+    yield None
+    return
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+
+  def split_bench(jobs):
+    import json  # pylint: disable=import-outside-toplevel
+    out = jobs.root / "bench"
+    python_module(jobs, "bench", ["tools.bench", "--exp", "smoke", "--envs", "--ppo-envs", "8",
+                                  "--ppo-iterations", "3", "--split", "--out", str(out),
+                                  "--tag", "split"], env)
+    (path,) = out.glob("*-split.json")
+    return json.loads(path.read_text())
+
+  jobs = Jobs(tmp_path_factory.mktemp("bench"), {"split_bench": split_bench})
+  yield jobs
+  jobs.kill()
+
+
+@pytest.fixture(scope="session")
+def split_bench(bench_chain) -> dict:
+  """The JSON that `tools.bench --split` wrote."""
+  return bench_chain.wait("split_bench")
+
+
 SMOKE_RUN, KL_PROBE_JSON = "run", "kl.json"  # the smoke chain's outputs, in its root
 KL_PROBE_VARIANTS = ("2:1e-6", "2:1e-2")  # minibatches:learning rate, a slow and a fast one
 

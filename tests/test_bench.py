@@ -1,13 +1,11 @@
 """tools.bench's split of PPO's wall: its arithmetic on worked events, and end to end on the
 smoke experiment (a profiler trace of Brax's own training program on the CPU)."""
 
-import json
 import math
 import os
 import subprocess
 import sys
 
-import pytest
 
 from tools import bench
 
@@ -59,19 +57,6 @@ def test_bad_override_is_one_error_line(tmp_path):
   assert out.returncode == 2, out.stderr
   assert out.stderr.strip().splitlines() == ["error: unknown config key 'run.no_such_key'"]
   assert not list(tmp_path.iterdir())
-
-
-@pytest.fixture(scope="module")
-def split_bench(tmp_path_factory):
-  """The JSON of `python -m tools.bench --split` on the smoke experiment (8 envs, 3 epochs)."""
-  out = tmp_path_factory.mktemp("bench")
-  argv = [sys.executable, "-m", "tools.bench", "--exp", "smoke", "--envs", "--ppo-envs", "8",
-          "--ppo-iterations", "3", "--split", "--out", str(out), "--tag", "split"]
-  ran = subprocess.run(argv, capture_output=True, text=True, cwd=ROOT, check=False,
-                       env=dict(os.environ, JAX_PLATFORMS="cpu"))
-  assert ran.returncode == 0, ran.stderr[-3000:]
-  (path,) = out.glob("*-split.json")
-  return json.loads(path.read_text())
 
 
 def test_split_of_a_cpu_training_step(split_bench):

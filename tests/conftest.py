@@ -183,6 +183,17 @@ def selected(request, name: str) -> bool:
   return any(name in getattr(item, "fixturenames", ()) for item in request.session.items)
 
 
+def one_step_chain(request, tmp_path_factory, step):
+  """For a session fixture (yield from): Jobs of the one step `step`, named as the fixture
+  that reads it, started with the session when a selected test needs it; else None."""
+  if not selected(request, step.__name__):
+    yield None
+    return
+  jobs = Jobs(tmp_path_factory.mktemp(step.__name__), {step.__name__: step})
+  yield jobs
+  jobs.kill()
+
+
 SIGNAL_PARAMS = "params.pkl"  # the signal training's pickled trees, in its chain's root
 
 
@@ -194,9 +205,6 @@ def signal_chain(request, tmp_path_factory):
   compile but runs MJX about four times slower there. Not started when no selected test
   needs it.
   """
-  if not selected(request, "signal_training"):
-    yield None
-    return
   flags = os.environ.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
   env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
 
@@ -206,9 +214,7 @@ def signal_chain(request, tmp_path_factory):
     with open(params, "rb") as f:
       return pickle.load(f)
 
-  jobs = Jobs(tmp_path_factory.mktemp("signal"), {"signal_training": signal_training})
-  yield jobs
-  jobs.kill()
+  yield from one_step_chain(request, tmp_path_factory, signal_training)
 
 
 @pytest.fixture(scope="session")
@@ -224,9 +230,6 @@ FLIGHT_SMOKE = "flight_full_smoke"  # every input of the flight variants, smoke'
 def flight_smoke_chain(request, tmp_path_factory):
   """`--exp flight_full_smoke` training (history, the filter's estimate, the privileged
   critic, the noise curriculum), started with the session when a selected test needs it."""
-  if not selected(request, "flight_smoke_run"):
-    yield None
-    return
   env = dict(os.environ, JAX_PLATFORMS="cpu")
 
   def flight_smoke_run(jobs):
@@ -235,9 +238,7 @@ def flight_smoke_chain(request, tmp_path_factory):
                                          str(run), "--quiet"], env)
     return run
 
-  jobs = Jobs(tmp_path_factory.mktemp("flight_smoke"), {"flight_smoke_run": flight_smoke_run})
-  yield jobs
-  jobs.kill()
+  yield from one_step_chain(request, tmp_path_factory, flight_smoke_run)
 
 
 @pytest.fixture(scope="session")
@@ -251,9 +252,6 @@ def bench_chain(request, tmp_path_factory):
   """`python -m tools.bench --split` on the smoke experiment (8 envs, 3 epochs), started with
   the session when a selected test needs it (its training step compiles without the cache,
   so that XLA dumps its HLO: a long compile, beside the tests)."""
-  if not selected(request, "split_bench"):
-    yield None
-    return
   env = dict(os.environ, JAX_PLATFORMS="cpu")
 
   def split_bench(jobs):
@@ -265,9 +263,7 @@ def bench_chain(request, tmp_path_factory):
     (path,) = out.glob("*-split.json")
     return json.loads(path.read_text())
 
-  jobs = Jobs(tmp_path_factory.mktemp("bench"), {"split_bench": split_bench})
-  yield jobs
-  jobs.kill()
+  yield from one_step_chain(request, tmp_path_factory, split_bench)
 
 
 @pytest.fixture(scope="session")

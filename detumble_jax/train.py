@@ -574,5 +574,17 @@ def _run(args) -> int:
   return 0
 
 
+def exit_command(code: int) -> None:
+  """Ends the command `python -m detumble_jax.train` with code. After an interrupt it ends at
+  once (os._exit; the guards have cleaned up and the line is out): Python's finalisation
+  beside XLA's compile threads, still running after a stop mid-compile, crashed once (exit
+  -11 after the line)."""
+  if code > 128:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)  # pylint: disable=protected-access
+  sys.exit(code)
+
+
 if __name__ == "__main__":
-  sys.exit(main())
+  exit_command(main())

@@ -183,15 +183,18 @@ def selected(request, name: str) -> bool:
   return any(name in getattr(item, "fixturenames", ()) for item in request.session.items)
 
 
-def one_step_chain(request, tmp_path_factory, step):
-  """For a session fixture (yield from): Jobs of the one step `step`, named as the fixture
-  that reads it, started with the session when a selected test needs it; else None."""
-  if not selected(request, step.__name__):
-    yield None
-    return
-  jobs = Jobs(tmp_path_factory.mktemp(step.__name__), {step.__name__: step})
+def background(request, tmp_path_factory, name: str, steps: dict):
+  """For a session fixture (yield from): start_jobs' Jobs of the steps that the selected
+  tests need (None when none), killed when the session ends."""
+  jobs = start_jobs(request, tmp_path_factory, name, steps)
   yield jobs
-  jobs.kill()
+  if jobs is not None:
+    jobs.kill()
+
+
+def one_step_chain(request, tmp_path_factory, step):
+  """background() of the one step `step`, named as the fixture that reads it."""
+  yield from background(request, tmp_path_factory, step.__name__, {step.__name__: step})
 
 
 SIGNAL_PARAMS = "params.pkl"  # the signal training's pickled trees, in its chain's root
@@ -519,10 +522,7 @@ def two_devices_chain(request, tmp_path_factory, smoke_chain, xla_cache):
   """One process with two CPU devices: a refused start, then, once the smoke run is there,
   its resume; started with the session. None when no selected test needs them."""
   assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(xla_cache)  # the jobs inherit it
-  jobs = start_jobs(request, tmp_path_factory, "two-devices", two_devices_steps(smoke_chain))
-  yield jobs
-  if jobs is not None:
-    jobs.kill()
+  yield from background(request, tmp_path_factory, "two-devices", two_devices_steps(smoke_chain))
 
 
 @pytest.fixture(scope="session", autouse=True)

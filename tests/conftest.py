@@ -21,9 +21,9 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
   os.environ.setdefault(_var, "1")
 import threadpoolctl  # pylint: disable=wrong-import-position
 _BLAS_LIMIT = threadpoolctl.threadpool_limits(1, user_api="blas")
-# The suite is compile-bound (tiny batches, MJX programs): XLA:CPU's backend optimisations
-# cost a third of each compile and buy little at these sizes.
-os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# The suite is compile-bound (tiny batches, MJX programs): suite_xla's compile options.
+import suite_xla  # pylint: disable=wrong-import-position
+os.environ["XLA_FLAGS"] = suite_xla.with_flags(os.environ.get("XLA_FLAGS", ""))
 # and the flags that train.main adds before its backend starts: XLA reads them once, into
 # every compile's options, so without them here the tests that train in this process would
 # never find the programs that the background trainings compiled (other cache keys).
@@ -204,11 +204,11 @@ SIGNAL_PARAMS = "params.pkl"  # the signal training's pickled trees, in its chai
 def signal_chain(request, tmp_path_factory):
   """The `signal` training, started in a subprocess with the session.
 
-  It runs without this file's --xla_backend_optimization_level=0, which saves seconds of
-  compile but runs MJX about four times slower there. Not started when no selected test
+  It runs at XLA's default optimisation level, not the suite's level 0, which saves
+  seconds of compile but runs MJX about four times slower there. Not started when no selected test
   needs it.
   """
-  flags = os.environ.get("XLA_FLAGS", "").replace("--xla_backend_optimization_level=0", "")
+  flags = os.environ.get("XLA_FLAGS", "").replace(suite_xla.OPTIMISATION_FLAG, "")
   env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
 
   def signal_training(jobs):

@@ -145,18 +145,6 @@ def record() -> None:
   np.savez_compressed(PATH, **compute())
 
 
-if __name__ == "__main__":
-  import os  # pylint: disable=import-outside-toplevel
-  os.environ.setdefault("JAX_PLATFORMS", "cpu")
-  # the suite's XLA options (tests/conftest.py): they decide the floats of every program
-  os.environ["XLA_FLAGS"] = "--xla_backend_optimization_level=0"
-  sys.path.insert(0, str(ROOT))
-  from detumble_jax import train as _train  # pylint: disable=import-outside-toplevel
-  _train.set_gpu_xla_flags()
-  record()
-  print(f"wrote {PATH}")
-
-
 # The smoke run's metrics rows (tests/conftest.py trains it), without the fields that
 # measure time: recorded from `train --exp smoke` under the suite's XLA options.
 SMOKE_ROWS = ROOT / "tests" / "data" / "smoke_rows.json"
@@ -166,3 +154,31 @@ TIME_FIELDS = ("wall", "sps", "time")
 def timeless(row: dict) -> dict:
   """A metrics row without the fields that measure time."""
   return {k: v for k, v in row.items() if not any(t in k for t in TIME_FIELDS)}
+
+
+def record_smoke_rows() -> None:
+  """Trains `--exp smoke` (seed 0) in a temporary folder and writes its rows, timeless."""
+  import json  # pylint: disable=import-outside-toplevel
+  import subprocess  # pylint: disable=import-outside-toplevel
+  import tempfile  # pylint: disable=import-outside-toplevel
+  with tempfile.TemporaryDirectory() as tmp:
+    run = pathlib.Path(tmp) / "run"
+    subprocess.run([sys.executable, "-m", "detumble_jax.train", "--exp", "smoke", "--out",
+                    str(run), "--quiet"], cwd=ROOT, check=True)
+    rows = [timeless(json.loads(line)) for line in (run / "metrics.jsonl").read_text().splitlines()]
+  SMOKE_ROWS.write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
+
+
+if __name__ == "__main__":
+  import os  # pylint: disable=import-outside-toplevel
+  os.environ.setdefault("JAX_PLATFORMS", "cpu")
+  # the suite's XLA options (tests/conftest.py): they decide the floats of every program
+  sys.path.insert(0, str(ROOT))
+  import suite_xla  # pylint: disable=import-outside-toplevel
+  os.environ["XLA_FLAGS"] = suite_xla.with_flags("")
+  from detumble_jax import train as _train  # pylint: disable=import-outside-toplevel
+  _train.set_gpu_xla_flags()
+  record()
+  print(f"wrote {PATH}")
+  record_smoke_rows()
+  print(f"wrote {SMOKE_ROWS}")

@@ -1,0 +1,19 @@
+"""The XLA:CPU options of every program the suite compiles (tests/conftest.py sets them;
+tests/step_fixture.py records under them): they decide the floats of every program.
+
+The suite is compile-bound (tiny batches, MJX programs), so both options trade run time
+that these sizes barely use for compile time:
+  - backend optimisation level 0: LLVM's optimisations cost a third of each compile;
+  - XLA:CPU's MLIR fusion emitters off (its elemental emitters instead): an 8-env MJX step
+    compiles in 4.1 s instead of 7.0 s, and a smoke training takes 30 s of CPU instead of
+    45 s, the same floats to within float32 rounding.
+"""
+
+FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+# only the first: the programs that run long are compiled at XLA's default level
+OPTIMISATION_FLAG = FLAGS[0]
+
+
+def with_flags(flags: str) -> str:
+  """An XLA_FLAGS value with the suite's options added after `flags`."""
+  return " ".join((flags, *FLAGS)).strip()

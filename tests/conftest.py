@@ -63,16 +63,18 @@ class Ran(NamedTuple):
 
 
 # A job's command runs under this prelude: prctl(PR_SET_PDEATHSIG, SIGKILL) kills it when the
-# session's job thread ends (pytest killed or interrupted), then it becomes the command. As a
-# prelude, not a preexec_fn: that would make subprocess fork a process running JAX's threads.
+# session's job thread ends (pytest killed or interrupted), it takes its niceness, then it
+# becomes the command. As a prelude, not a preexec_fn: that would make subprocess fork a
+# process running JAX's threads.
 DIE_WITH_PARENT = ("import ctypes, os, sys; ctypes.CDLL(None).prctl(1, 9, 0, 0, 0); "
-                   "os.getppid() == int(sys.argv[1]) or sys.exit(1); "
-                   "os.execvp(sys.argv[2], sys.argv[2:])")
+                   "os.getppid() == int(sys.argv[1]) or sys.exit(1); os.nice(int(sys.argv[2])); "
+                   "os.execvp(sys.argv[3], sys.argv[3:])")
 
 
-def dies_with_parent(argv) -> list:
-  """argv run so that it is killed when the thread that starts it ends (Linux)."""
-  return [sys.executable, "-c", DIE_WITH_PARENT, str(os.getpid()), *argv]
+def dies_with_parent(argv, nice: int = 0) -> list:
+  """argv run at niceness `nice` so that it is killed when the thread that starts it ends
+  (Linux)."""
+  return [sys.executable, "-c", DIE_WITH_PARENT, str(os.getpid()), str(nice), *argv]
 
 
 class Jobs:
@@ -81,12 +83,12 @@ class Jobs:
   exception is kept for them. kill() ends the running job and skips the steps not begun.
 
   The suite is compile-bound and XLA:CPU compiles mostly on one core: these jobs compile
-  on the other core while the tests go on. Their outputs, and the log jobs.log, are under
-  root.
+  on the other core while the tests go on, their processes at niceness `nice`. Their
+  outputs, and the log jobs.log, are under root.
   """
 
-  def __init__(self, root: pathlib.Path, steps: dict):
-    self.root, self.steps = root, steps
+  def __init__(self, root: pathlib.Path, steps: dict, nice: int = 0):
+    self.root, self.steps, self.nice = root, steps, nice
     self.done = {name: threading.Event() for name in steps}
     self.results, self.errors, self.procs, self.stopped = {}, {}, [], False
     self.lock = threading.Lock()  # kill() against launch() starting processes
@@ -131,7 +133,7 @@ class Jobs:
       for i, (argv, cwd, env) in enumerate(commands):
         out, err = self.root / f"{name}.{i}.out", self.root / f"{name}.{i}.err"
         with open(out, "w") as o, open(err, "w") as e:
-          self.procs.append(subprocess.Popen(dies_with_parent(argv), cwd=cwd, env=env,
+          self.procs.append(subprocess.Popen(dies_with_parent(argv, self.nice), cwd=cwd, env=env,
                                              stdout=o, stderr=e))
         files.append((out, err))
     procs = self.procs
@@ -183,18 +185,29 @@ def selected(request, name: str) -> bool:
   return any(name in getattr(item, "fixturenames", ()) for item in request.session.items)
 
 
-def background(request, tmp_path_factory, name: str, steps: dict):
+def background(request, tmp_path_factory, name: str, steps: dict, nice: int = 0):
   """For a session fixture (yield from): start_jobs' Jobs of the steps that the selected
   tests need (None when none), killed when the session ends."""
-  jobs = start_jobs(request, tmp_path_factory, name, steps)
+  jobs = start_jobs(request, tmp_path_factory, name, steps, nice)
   yield jobs
   if jobs is not None:
     jobs.kill()
 
 
+# Niceness of the background processes. The cores are shared by more processes than they
+# have throughout; pytest's own process (the tests and the commands they run, at niceness 0)
+# has the most work that must run in order, so it keeps a core: Linux shares a core by
+# weight, 1024 at niceness 0, 215 at 7, 70 at 12, and the four chain processes that run
+# together after the smoke training weigh less than it. The one-step chains gate nothing:
+# the smoke training, which the KL probe and the multi-device jobs wait for, goes first.
+CHAIN_NICE, ONE_STEP_NICE = 7, 12
+
+
 def one_step_chain(request, tmp_path_factory, step):
-  """background() of the one step `step`, named as the fixture that reads it."""
-  yield from background(request, tmp_path_factory, step.__name__, {step.__name__: step})
+  """background() of the one step `step`, named as the fixture that reads it, at
+  ONE_STEP_NICE."""
+  yield from background(request, tmp_path_factory, step.__name__, {step.__name__: step},
+                        ONE_STEP_NICE)
 
 
 SIGNAL_PARAMS = "params.pkl"  # the signal training's pickled trees, in its chain's root
@@ -308,7 +321,7 @@ def smoke_chain(request, tmp_path_factory, xla_cache):
   if selected(request, "kl_probe_run"):
     steps["kl_probe_run"] = kl_probe_run
   assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(xla_cache)  # the jobs inherit it
-  jobs = Jobs(tmp_path_factory.mktemp("smoke"), steps)
+  jobs = Jobs(tmp_path_factory.mktemp("smoke"), steps, CHAIN_NICE)
   yield jobs
   jobs.kill()
 
@@ -504,17 +517,34 @@ JOB_CHAINS = {"two_devices_chain": ("two_devices_refusal", "two_devices_resumed_
 JOB_FIXTURES = tuple(step for steps in JOB_CHAINS.values() for step in steps)
 
 
+# What the tests read of the background chains, by when it is there: the first chains end
+# about together; kl_probe_run and the multi-device jobs start once smoke_run is there.
+FIRST_RUNS = ("smoke_run", "signal_training", "flight_smoke_run", "split_bench")
+LATER_RUNS = ("kl_probe_run", *JOB_FIXTURES)
+
+
+def wave(item) -> int:
+  """0 for a test that reads no background run, 1 for one that reads only the first runs,
+  2 for one that reads a later one."""
+  names = set(getattr(item, "fixturenames", ()))
+  return 2 if names & set(LATER_RUNS) else 1 if names & set(FIRST_RUNS) else 0
+
+
 def pytest_collection_modifyitems(items):
-  """The tests that read these jobs run last, so that the other tests run while they train."""
-  items.sort(key=lambda item: any(f in JOB_FIXTURES for f in getattr(item, "fixturenames", ())))
+  """The tests that read background runs run after those that do not, and those that read
+  the later runs last: the tests run while the runs train, and none waits for a run while
+  others could go on (the order within each wave is pytest's)."""
+  items.sort(key=wave)
 
 
-def start_jobs(request, tmp_path_factory, name: str, steps: dict):
-  """Jobs of the steps that the selected tests need; None when they need none."""
+def start_jobs(request, tmp_path_factory, name: str, steps: dict, nice: int = 0):
+  """Jobs of the steps that the selected tests need, at niceness `nice`; None when they
+  need none."""
   wanted = {s for s in steps if selected(request, s)}
   if not wanted:
     return None
-  return Jobs(tmp_path_factory.mktemp(name), {s: f for s, f in steps.items() if s in wanted})
+  return Jobs(tmp_path_factory.mktemp(name), {s: f for s, f in steps.items() if s in wanted},
+              nice)
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -522,7 +552,8 @@ def two_devices_chain(request, tmp_path_factory, smoke_chain, xla_cache):
   """One process with two CPU devices: a refused start, then, once the smoke run is there,
   its resume; started with the session. None when no selected test needs them."""
   assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(xla_cache)  # the jobs inherit it
-  yield from background(request, tmp_path_factory, "two-devices", two_devices_steps(smoke_chain))
+  yield from background(request, tmp_path_factory, "two-devices", two_devices_steps(smoke_chain),
+                        CHAIN_NICE)
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -530,7 +561,8 @@ def two_processes_chain(request, tmp_path_factory, smoke_chain, xla_cache):
   """Two processes of one CPU device each: a refused start, then, once the smoke run is
   there, its resume; started with the session. None when no selected test needs them."""
   assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(xla_cache)  # the jobs inherit it
-  jobs = start_jobs(request, tmp_path_factory, "two-processes", two_processes_steps(smoke_chain))
+  jobs = start_jobs(request, tmp_path_factory, "two-processes", two_processes_steps(smoke_chain),
+                    CHAIN_NICE)
   yield jobs
   if jobs is not None:
     jobs.kill()

@@ -7,6 +7,9 @@ that these sizes barely use for compile time:
   - XLA:CPU's MLIR fusion emitters off (its elemental emitters instead): an 8-env MJX step
     compiles in 4.1 s instead of 7.0 s, and a smoke training takes 30 s of CPU instead of
     45 s, the same floats to within float32 rounding.
+Not taken: XLA's while-loop passes off (invariant code motion, constant sinking) compile the
+step in 3.4 s, but change a loop's floats, so that test_switches' unrolled GAE no longer
+gives Brax's loop bit for bit (1.5e-8), as it does under XLA's own passes.
 """
 
 FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")

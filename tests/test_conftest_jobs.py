@@ -53,3 +53,13 @@ def test_a_killed_session_leaves_no_job_running(sig):
     assert not alive(child), f"job process {child} outlived its session ({sig.name})"
   finally:
     parent.kill()
+
+
+def test_a_jobs_processes_run_at_its_niceness(tmp_path):
+  sys.path.insert(0, str(ROOT / "tests"))
+  import conftest  # pylint: disable=import-outside-toplevel
+  argv = [sys.executable, "-c", "import os; print(os.nice(0))"]
+  jobs = conftest.Jobs(tmp_path, {"niceness": lambda jobs: jobs.launch(
+      "niceness", [(argv, None, None)], 30)}, nice=3)
+  (ran,) = jobs.wait("niceness")
+  assert ran.returncode == 0 and int(ran.stdout) == os.nice(0) + 3

@@ -3,8 +3,10 @@
 The MJX env (reset and a few steps, default and flight configs: the two programs the suite
 compiles anyway) and the CPU replayer (one short episode under the paper's env config and
 under every condition of the flight suite), for fixed keys, draws and actions. record()
-writes tests/data/step_fixture.npz; `python tests/step_fixture.py` rewrites it, which is
-only right when a change of behaviour is intended (say so in the commit).
+writes tests/data/step_fixture.npz and record_smoke_rows() tests/data/smoke_rows.json;
+`python tests/step_fixture.py` rewrites both under the suite's XLA options
+(tests/suite_xla.py), which is only right when a change of behaviour, or of those options,
+is intended (say so in the commit).
 """
 
 import pathlib

@@ -299,9 +299,6 @@ def smoke_chain(request, tmp_path_factory, xla_cache):
   They share this session's compile cache, so the tests that load or resume the smoke
   run find its evaluation program compiled. Not started when no selected test needs them.
   """
-  if not (selected(request, "smoke_run") or selected(request, "kl_probe_run")):
-    yield None
-    return
   env = dict(os.environ, JAX_PLATFORMS="cpu")
 
   def smoke_run(jobs):
@@ -317,13 +314,9 @@ def smoke_chain(request, tmp_path_factory, xla_cache):
                                      "--out", str(out)], env)
     return out
 
-  steps = {"smoke_run": smoke_run}
-  if selected(request, "kl_probe_run"):
-    steps["kl_probe_run"] = kl_probe_run
   assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(xla_cache)  # the jobs inherit it
-  jobs = Jobs(tmp_path_factory.mktemp("smoke"), steps, CHAIN_NICE)
-  yield jobs
-  jobs.kill()
+  yield from background(request, tmp_path_factory, "smoke",
+                        {"smoke_run": smoke_run, "kl_probe_run": kl_probe_run}, CHAIN_NICE)
 
 
 @pytest.fixture(scope="session")
@@ -537,10 +530,14 @@ def pytest_collection_modifyitems(items):
   items.sort(key=wave)
 
 
+NEEDS = {"kl_probe_run": "smoke_run"}  # a step, and the step of its chain whose result it reads
+
+
 def start_jobs(request, tmp_path_factory, name: str, steps: dict, nice: int = 0):
-  """Jobs of the steps that the selected tests need, at niceness `nice`; None when they
-  need none."""
+  """Jobs of the steps that the selected tests need, and of the steps these read (NEEDS),
+  at niceness `nice`; None when they need none."""
   wanted = {s for s in steps if selected(request, s)}
+  wanted |= {NEEDS[s] for s in wanted if s in NEEDS}
   if not wanted:
     return None
   return Jobs(tmp_path_factory.mktemp(name), {s: f for s, f in steps.items() if s in wanted},

@@ -174,7 +174,7 @@ def record_smoke_rows() -> None:
 if __name__ == "__main__":
   import os  # pylint: disable=import-outside-toplevel
   os.environ.setdefault("JAX_PLATFORMS", "cpu")
-  # the suite's XLA options (tests/conftest.py): they decide the floats of every program
+  # the suite's XLA options: they decide the floats of every program
   sys.path.insert(0, str(ROOT))
   import suite_xla  # pylint: disable=import-outside-toplevel
   os.environ["XLA_FLAGS"] = suite_xla.with_flags("")

@@ -56,8 +56,7 @@ def test_a_killed_session_leaves_no_job_running(sig):
 
 
 def test_a_jobs_processes_run_at_its_niceness(tmp_path):
-  sys.path.insert(0, str(ROOT / "tests"))
-  import conftest  # pylint: disable=import-outside-toplevel
+  import conftest  # pylint: disable=import-outside-toplevel  # this session's, on pytest's path
   argv = [sys.executable, "-c", "import os; print(os.nice(0))"]
   jobs = conftest.Jobs(tmp_path, {"niceness": lambda jobs: jobs.launch(
       "niceness", [(argv, None, None)], 30)}, nice=3)

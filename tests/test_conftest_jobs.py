@@ -13,9 +13,12 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 # A pytest-like parent: starts a Jobs step whose process sleeps, prints that process's pid,
-# then waits to be signalled.
+# then waits to be signalled. It takes Python's own SIGINT handler, as a pytest started from a
+# terminal has it: a pytest started in the background of a script inherits SIGINT ignored, and
+# so would this parent, which then never ends on SIGINT.
 PARENT = textwrap.dedent("""
-    import pathlib, sys, tempfile, time
+    import pathlib, signal, sys, tempfile, time
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     sys.path.insert(0, {tests!r})
     import conftest
     root = pathlib.Path(tempfile.mkdtemp())

@@ -165,7 +165,7 @@ def bench_ppo(num_envs: int, iterations: int, overrides, exp: str = "paper",
 
   # as train.train_with_brax runs it, training-episode logging included
   names = named_pieces() if split else contextlib.nullcontext()
-  with compat.compile_once(), switches.applied(cfg), names:
+  with train.frozen_heap(), compat.compile_once(), switches.applied(cfg), names:
     make_policy, params, _ = ppo.train(
         num_timesteps=p.num_timesteps, num_evals=iterations + 1, run_evals=False,
         log_training_metrics=cfg.run.log_training_metrics, training_metrics_steps=per_iter,

@@ -46,10 +46,11 @@ def kl_rows(cfg, restore, num_envs, iterations, minibatches, lr):
   p.num_timesteps = num_envs * p.unroll_length * iterations
   rows = []
   keep = ("training/kl_mean", "training/policy_dist_mean_std", "training/learning_rate")
-  ppo.train(num_timesteps=p.num_timesteps, num_evals=iterations + 1, restore_params=restore,
-            run_evals=False, log_training_metrics=False,
-            progress_fn=lambda _, m: rows.append({k: float(m[k]) for k in keep if k in m}),
-            **train.ppo_train_args(cfg))
+  with train.frozen_heap():
+    ppo.train(num_timesteps=p.num_timesteps, num_evals=iterations + 1, restore_params=restore,
+              run_evals=False, log_training_metrics=False,
+              progress_fn=lambda _, m: rows.append({k: float(m[k]) for k in keep if k in m}),
+              **train.ppo_train_args(cfg))
   return rows
 
 

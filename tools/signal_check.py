@@ -23,7 +23,7 @@ def trained_params(cfg) -> list:
   experiment.validate(cfg)
   trees = []
   keep = lambda step, _, params: trees.append((int(step), checkpoints.params_to_tree(params)))
-  with compat.compile_once():
+  with train.frozen_heap(), compat.compile_once():
     ppo.train(run_evals=False, num_timesteps=cfg.ppo.num_timesteps, num_evals=cfg.ppo.num_evals,
               policy_params_fn=keep, log_training_metrics=False, **train.ppo_train_args(cfg))
   return trees

@@ -217,11 +217,12 @@ SIGNAL_PARAMS = "params.pkl"  # the signal training's pickled trees, in its chai
 def signal_chain(request, tmp_path_factory):
   """The `signal` training, started in a subprocess with the session.
 
-  It runs at XLA's default optimisation level, not the suite's level 0, which saves
-  seconds of compile but runs MJX about four times slower there. Not started when no selected test
-  needs it.
+  It runs at optimisation level 1 (suite_xla.SIGNAL_LEVEL_FLAG), not the suite's level 0,
+  which saves seconds of compile but runs MJX about four times slower. Not started when no
+  selected test needs it.
   """
-  flags = os.environ.get("XLA_FLAGS", "").replace(suite_xla.OPTIMISATION_FLAG, "")
+  flags = os.environ.get("XLA_FLAGS", "").replace(suite_xla.OPTIMISATION_FLAG,
+                                                  suite_xla.SIGNAL_LEVEL_FLAG)
   env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
 
   def signal_training(jobs):

@@ -13,8 +13,12 @@ gives Brax's loop bit for bit (1.5e-8), as it does under XLA's own passes.
 """
 
 FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
-# only the first: the programs that run long are compiled at XLA's default level
+# only the first: the programs that run long are compiled at another level
 OPTIMISATION_FLAG = FLAGS[0]
+# The signal training's level (it runs 48,000 env steps): LLVM's O1 compiles its program
+# faster than XLA's default and runs it about as fast, 30 s of CPU against 35 s (24 s of
+# wall against 27 s), a 2-core machine, back to back.
+SIGNAL_LEVEL_FLAG = "--xla_backend_optimization_level=1"
 
 
 def with_flags(flags: str) -> str:

@@ -267,8 +267,9 @@ def flight_smoke_run(flight_smoke_chain) -> pathlib.Path:
 @pytest.fixture(scope="session", autouse=True)
 def bench_chain(request, tmp_path_factory):
   """`python -m tools.bench --split` on the smoke experiment (8 envs, 3 epochs), started with
-  the session when a selected test needs it (its training step compiles without the cache,
-  so that XLA dumps its HLO: a long compile, beside the tests)."""
+  the session when a selected test needs it. Its training program (one training step an
+  epoch) is its own, so compiled and dumped; its evaluation is the smoke run's, from the
+  session's cache once that run has compiled it."""
   env = dict(os.environ, JAX_PLATFORMS="cpu")
 
   def split_bench(jobs):

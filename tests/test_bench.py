@@ -50,6 +50,13 @@ def test_named_pieces_are_undone():
   assert acting.generate_unroll is before
 
 
+def test_a_split_without_a_dumped_program_says_why(tmp_path):
+  split = bench.split_from_trace(tmp_path / "trace", tmp_path / "dump", [])
+  assert split == {"error": "XLA dumped no program: a program that a compile cache "
+                            "($JAX_COMPILATION_CACHE_DIR) holds is loaded, not compiled, so not "
+                            "dumped"}
+
+
 def test_bad_override_is_one_error_line(tmp_path):
   out = subprocess.run([sys.executable, "-m", "tools.bench", "--envs", "--ppo-envs",
                         "--ppo-variant", "run.no_such_key=1", "--out", str(tmp_path)],

@@ -7,9 +7,11 @@ other. Writes bench/<device>-<date>.json with the device, commit, date and every
 
 --split: the wall of PPO's training step split into rollout (env steps and policy inference)
 and update (normaliser update and the SGD epochs), from a JAX profiler trace of the last
-training steps of the PPO measurement, and the cost of one in-run evaluation (`split` in each
-PPO entry; split_from_trace says how). --ppo-variant: the PPO measurement again with more
-overrides (a switch of detumble_jax.switches, say), in the same process.
+training steps of the PPO measurement and XLA's dump of the programs it compiles, and the
+cost of one in-run evaluation (`split` in each PPO entry; split_from_trace says how). It
+compiles without a compile cache unless $JAX_COMPILATION_CACHE_DIR names one. --ppo-variant:
+the PPO measurement again with more overrides (a switch of detumble_jax.switches, say), in
+the same process.
 """
 
 import contextlib
@@ -313,6 +315,9 @@ def split_from_trace(trace_dir, dump_dir, epoch_walls) -> dict:
   the program's wall from its first op to its last.
   """
   ops, names = hlo_ops(dump_dir)
+  if not ops:
+    return {"error": "XLA dumped no program: a program that a compile cache "
+                     "($JAX_COMPILATION_CACHE_DIR) holds is loaded, not compiled, so not dumped"}
   events = trace_events(trace_dir)
   programs = {prog for (prog, _), (_, name) in ops.items() if SCOPE_PREFIX + "rollout" in name}
   by_module = {names[prog]: prog for prog in programs}  # for events without a program id
@@ -465,8 +470,11 @@ def _main(argv) -> int:
     dump = os.environ[HLO_DUMP_ENV] = tempfile.mkdtemp(prefix="detumble-bench-hlo-")
     os.environ["XLA_FLAGS"] += (f" --xla_dump_to={dump} --xla_dump_hlo_as_text"
                                 f" --xla_dump_hlo_module_re={DUMP_MODULES}")
-    # a program loaded from the compile cache is not compiled, so never dumped
-    jax.config.update("jax_enable_compilation_cache", False)
+    # A program loaded from a compile cache is not compiled, so never dumped: no cache
+    # unless $JAX_COMPILATION_CACHE_DIR names one (the test suite's: it loads the smoke run's
+    # evaluation; a split's training programs, one training step an epoch, are its own).
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+      jax.config.update("jax_enable_compilation_cache", False)
   try:
     return measure(args)
   finally:

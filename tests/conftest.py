@@ -468,7 +468,7 @@ def two_devices_steps(smoke_chain) -> dict:
     if smoke_chain is None:
       raise RuntimeError("the smoke chain was not started")
     run = killed_after_first_checkpoint(smoke_chain.wait("smoke_run"), jobs.root / "resumed")
-    env = job_env(TWO_DEVICES_FLAG)  # the session's cache: the smoke run's evaluation program
+    env = job_env(TWO_DEVICES_FLAG)  # the session's cache: it holds no two-device program before
     (ran,) = jobs.launch("resumed", [train_command(["--resume", str(run)], ROOT, env)],
                          TRAIN_TIMEOUT_S)
     return ran, run

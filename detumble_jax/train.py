@@ -78,19 +78,22 @@ def set_gpu_xla_flags() -> str:
 @contextlib.contextmanager
 def frozen_heap():
   """Within: the objects alive at its start are out of the garbage collector's reach
-  (gc.freeze after a collection; gc.unfreeze at the end).
+  (gc.freeze after a collection; gc.unfreeze at the end, unless the caller had frozen some
+  before: unfreezing is all or nothing, and theirs stay frozen).
 
   Brax's PPO traces its programs in there: tracing makes hundreds of thousands of
   short-lived objects, and each full pass of the collector would also walk the heap that
   jax, brax and mujoco hold since their import (an MJX step traces in about 15% less time).
   """
   import gc  # pylint: disable=import-outside-toplevel
+  frozen_before = gc.get_freeze_count() > 0
   gc.collect()
   gc.freeze()
   try:
     yield
   finally:
-    gc.unfreeze()
+    if not frozen_before:
+      gc.unfreeze()
 
 
 def network_factory(net, privileged_critic=False):

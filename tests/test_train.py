@@ -314,3 +314,19 @@ def test_policy_head_init_scale_scales_only_the_output_layer(distribution):
   expected = np.tanh(0.01 * np.arctanh(a1)) if distribution == "tanh_normal" else 0.01 * a1
   np.testing.assert_allclose(a2, expected, rtol=1e-3, atol=1e-6)
   assert np.abs(a1).max() > 0.3 and np.abs(a2).max() < 0.03
+
+
+def test_frozen_heap_freezes_within_and_leaves_a_callers_freeze_alone():
+  import gc  # pylint: disable=import-outside-toplevel
+  gc.unfreeze()  # the session's own freeze (conftest), made again at the end
+  try:
+    with train.frozen_heap():
+      assert gc.get_freeze_count() > 0
+    assert gc.get_freeze_count() == 0
+    gc.freeze()  # a caller's
+    before = gc.get_freeze_count()
+    with train.frozen_heap():
+      pass
+    assert gc.get_freeze_count() >= before
+  finally:
+    gc.freeze()

@@ -51,6 +51,11 @@ def device_put_replicated_on_pmap_axis(tree, devices):
   return jax.tree.map(lambda x: jax.device_put(_replicate(x, devices), sharding), tree)
 
 
+def evaluation_device():
+  """The device of the in-run evaluation (committed_evaluator's): this process's first."""
+  return jax.local_devices()[0]
+
+
 def committed_evaluator(evaluator_cls):
   """A subclass of Brax's Evaluator whose first eval state is committed to the device.
 
@@ -64,7 +69,7 @@ def committed_evaluator(evaluator_cls):
     def __init__(self, *args, **kwargs):
       super().__init__(*args, **kwargs)
       self._eval_state_to_donate = jax.device_put(self._eval_state_to_donate,
-                                                  jax.local_devices()[0])
+                                                  evaluation_device())
 
   return CommittedEvaluator
 

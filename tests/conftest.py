@@ -512,8 +512,9 @@ JOB_CHAINS = {"two_devices_chain": ("two_devices_refusal", "two_devices_resumed_
 JOB_FIXTURES = tuple(step for steps in JOB_CHAINS.values() for step in steps)
 
 
-# What the tests read of the background chains, by when it is there: the first chains end
-# about together; kl_probe_run and the multi-device jobs start once smoke_run is there.
+# What the tests read of the background chains, by when it starts: the first runs with the
+# session, the later ones once smoke_run is there (the one-step chains, niced more, may still
+# end after them).
 FIRST_RUNS = ("smoke_run", "signal_training", "flight_smoke_run", "split_bench")
 LATER_RUNS = ("kl_probe_run", *JOB_FIXTURES)
 

@@ -57,11 +57,16 @@ def evaluation_device():
 
 
 def committed_evaluator(evaluator_cls):
-  """A subclass of Brax's Evaluator whose first eval state is committed to the device.
+  """A subclass of Brax's Evaluator whose first eval state and parameters are committed to
+  evaluation_device(), so that its program compiles once and is the same program for every
+  caller.
 
   Brax's Evaluator keeps the state its last evaluation returned, committed to the device by
   the (committed) policy params it ran with; its first state, from a reset on uncommitted
   keys, is not: the evaluation program would compile twice, for the first call and the rest.
+  The parameters go to the device as one array each: those that Brax's training returns, or
+  hands over in a multi-process run, are laid out over its pmap mesh, and their program would
+  be another (another cache key) than the one that a run's parameters compiled.
   """
 
   class CommittedEvaluator(evaluator_cls):
@@ -70,6 +75,10 @@ def committed_evaluator(evaluator_cls):
       super().__init__(*args, **kwargs)
       self._eval_state_to_donate = jax.device_put(self._eval_state_to_donate,
                                                   evaluation_device())
+
+    def run_evaluation(self, policy_params, *args, **kwargs):
+      return super().run_evaluation(jax.device_put(policy_params, evaluation_device()),
+                                    *args, **kwargs)
 
   return CommittedEvaluator
 

@@ -243,13 +243,9 @@ class Recorder:
 
   def evaluate(self, make_policy, params) -> dict:
     """Brax's evaluation (deterministic policy per ppo.deterministic_eval) on fresh eval episodes."""
-    import jax  # pylint: disable=import-outside-toplevel
-    from detumble_jax import compat  # pylint: disable=import-outside-toplevel
     if self.evaluator is None:  # built at the first eval point, so its compile comes after the first epoch
       self.evaluator = make_evaluator(self.cfg, self.eval_env, make_policy)
-    # on the evaluator's device, one array each: the parameters that a multi-process training
-    # hands over are laid out otherwise, and would compile the evaluation a second time
-    return self.evaluator.run_evaluation(jax.device_put(params, compat.evaluation_device()), {})
+    return self.evaluator.run_evaluation(params, {})
 
   def keep_if_best(self, steps, params, meta, evaluated):
     """Makes the checkpoint just evaluated best/'s only one when its evaluation beats the

@@ -87,23 +87,45 @@ class Drift(Env):
     return "none"
 
 
-def evaluation_compiles(evaluator_cls, make_policy=None, params=None):
+def on_the_evaluation_device(p):
+  """p committed to the evaluation's device, one array each."""
+  return jax.device_put(p, compat.evaluation_device())
+
+
+def on_a_pmap_mesh(p):
+  """p laid out over a one-device mesh of the pmap axis, as Brax's training returns it."""
+  from jax.sharding import Mesh, NamedSharding, PartitionSpec  # pylint: disable=import-outside-toplevel
+  mesh = Mesh(np.array([compat.evaluation_device()]), (compat.PMAP_AXIS,))
+  return jax.device_put(p, NamedSharding(mesh, PartitionSpec()))
+
+
+def evaluation_compiles(evaluator_cls, make_policy=None, params=None, places=None):
   """How many programs evaluations with committed params (as Brax's) compiled: three with the
-  same params, or one with each of a list of params (as they come from training steps)."""
+  same params, or one with each of a list of params (as they come from training steps);
+  places[i] puts the i-th on its device (on_the_evaluation_device without places)."""
   env = brax_wrappers.EpisodeWrapper(brax_wrappers.VmapWrapper(Drift()), 5, 1)
   if make_policy is None:
     make_policy = lambda gain: (lambda obs, key: (-gain * obs, {}))
     params = [jp.float32(0.5)] * 3
   ev = evaluator_cls(env, make_policy, num_eval_envs=2, episode_length=5, action_repeat=1,
                      key=jax.random.PRNGKey(0))
-  for p in params:
-    ev.run_evaluation(jax.device_put(p, jax.local_devices()[0]), {})
+  for p, place in zip(params, places or [on_the_evaluation_device] * len(params)):
+    ev.run_evaluation(place(p), {})
   return ev._generate_eval_unroll._cache_size()  # pylint: disable=protected-access
 
 
 def test_committed_evaluator_compiles_its_evaluation_once():
   assert evaluation_compiles(acting.Evaluator) == 2  # Brax's own: the first call, then the rest
   assert evaluation_compiles(compat.committed_evaluator(acting.Evaluator)) == 1
+
+
+def test_committed_evaluator_is_one_program_for_parameters_of_either_layout():
+  """Parameters laid out over the pmap mesh (as Brax's training returns them, and as the
+  benchmark evaluates them) and a run's, one array each on the device, run one program."""
+  layouts = [on_a_pmap_mesh, on_the_evaluation_device, on_a_pmap_mesh]
+  evaluator = compat.committed_evaluator(acting.Evaluator)
+  assert evaluation_compiles(evaluator, places=layouts) == 1
+  assert evaluation_compiles(acting.Evaluator, places=layouts) == 3  # Brax's own
 
 
 @pytest.mark.parametrize("distribution", policy.DISTRIBUTIONS)

@@ -198,16 +198,16 @@ def background(request, tmp_path_factory, name: str, steps: dict, nice: int = 0)
 # have throughout; pytest's own process (the tests and the commands they run, at niceness 0)
 # has the most work that must run in order, so it keeps a core: Linux shares a core by
 # weight, 1024 at niceness 0, 215 at 7, 70 at 12, and the four chain processes that run
-# together after the smoke training weigh less than it. The one-step chains gate nothing:
-# the smoke training, which the KL probe and the multi-device jobs wait for, goes first.
+# together after the smoke training weigh less than it. What gates work goes first: the
+# smoke training (the KL probe and the multi-device jobs wait for it) and the flight smoke
+# training (a test exports and replays its checkpoint, about 9 s of pytest's CPU) at
+# CHAIN_NICE; the signal training and the bench's split, whose tests only read them, after.
 CHAIN_NICE, ONE_STEP_NICE = 7, 12
 
 
-def one_step_chain(request, tmp_path_factory, step):
-  """background() of the one step `step`, named as the fixture that reads it, at
-  ONE_STEP_NICE."""
-  yield from background(request, tmp_path_factory, step.__name__, {step.__name__: step},
-                        ONE_STEP_NICE)
+def one_step_chain(request, tmp_path_factory, step, nice: int = ONE_STEP_NICE):
+  """background() of the one step `step`, named as the fixture that reads it, at `nice`."""
+  yield from background(request, tmp_path_factory, step.__name__, {step.__name__: step}, nice)
 
 
 SIGNAL_PARAMS = "params.pkl"  # the signal training's pickled trees, in its chain's root
@@ -255,7 +255,7 @@ def flight_smoke_chain(request, tmp_path_factory):
                                          str(run), "--quiet"], env)
     return run
 
-  yield from one_step_chain(request, tmp_path_factory, flight_smoke_run)
+  yield from one_step_chain(request, tmp_path_factory, flight_smoke_run, CHAIN_NICE)
 
 
 @pytest.fixture(scope="session")

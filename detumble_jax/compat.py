@@ -65,8 +65,8 @@ def committed_evaluator(evaluator_cls):
   the (committed) policy params it ran with; its first state, from a reset on uncommitted
   keys, is not: the evaluation program would compile twice, for the first call and the rest.
   The parameters go to the device as one array each: those that Brax's training returns, or
-  hands over in a multi-process run, are laid out over its pmap mesh, and their program would
-  be another (another cache key) than the one that a run's parameters compiled.
+  hands over in a multi-process run, are laid out over its pmap mesh, and would lower to
+  another program (another cache key) than a run's parameters do.
   """
 
   class CommittedEvaluator(evaluator_cls):

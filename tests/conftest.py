@@ -533,14 +533,14 @@ def pytest_collection_modifyitems(items):
   items.sort(key=wave)
 
 
-def pytest_collection_finish(session):  # pylint: disable=unused-argument
-  """What pytest, the libraries and the test modules hold once collected is frozen out of
-  the garbage collector's passes (gc.freeze), as train.frozen_heap does for a training:
-  the tests trace MJX programs, whose short-lived objects start the collector often, and
-  each full pass would walk that whole heap (about 2 s of this process's CPU)."""
-  import gc  # pylint: disable=import-outside-toplevel
-  gc.collect()
-  gc.freeze()
+@pytest.hookimpl(wrapper=True)
+def pytest_runtestloop(session):  # pylint: disable=unused-argument
+  """The tests run in train.frozen_heap, as a training traces: what pytest, the libraries and
+  the test modules hold once collected is out of the garbage collector's passes. The tests
+  trace MJX programs, whose short-lived objects start the collector often, and each full
+  pass would walk that whole heap (about 2 s of this process's CPU)."""
+  with _train.frozen_heap():
+    return (yield)
 
 
 NEEDS = {"kl_probe_run": "smoke_run"}  # a step, and the step of its chain whose result it reads
